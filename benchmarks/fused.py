@@ -2,9 +2,11 @@
 
 One frame is: the GMR expert of the current skill on the proprioceptive features,
 the visual k-NN expert (MobileNetV2 features at 224x224 from the camera frame, then
-the single-frame two-stage search against a memory bank), and the causal gate over
-the last ``receptive_field`` frames of expert scores. Each piece is jitted once and
-timed separately and together (median of many calls, after warm-up).
+the single-frame two-stage search against a memory bank), and the causal gate's online
+step (``ivadjax.moe.gate_stream_step``, over the last ``receptive_field`` frames of
+expert scores). Each piece is jitted once and timed separately and together (median
+of many calls, after warm-up). ``gate_predict`` on the same window is timed too: it
+checks its inputs on the host, which costs a device synchronisation per call.
 
 The memory bank holds unit random vectors of the real shape (``--bank-images``
 frames x 196 patches x 512 channels, as MobileNetV2 gives); the search cost depends
@@ -38,7 +40,7 @@ def median_ms(fn, repeats: int) -> float:
 
 def main(argv=None):
     from ivadjax import gmm, knn, models, moe
-    from ivadjax.gmm._skills import _skill_detect
+    from ivadjax.gmm._skills import _skill_detect_modalities
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--bank-images", type=int, default=1104, help="frames in the bank "
@@ -63,7 +65,9 @@ def main(argv=None):
                          skill_names=("a", "b", "c", "d"), feature_names=tuple("abcdefgh"))
     frame_feat = jnp.asarray(x[:1])
     one_skill = jnp.zeros((1,), jnp.int32)
-    gmr_call = lambda: _skill_detect(model, frame_feat[:, :4], frame_feat[:, 4:], one_skill).eps  # noqa: E731
+    # per-modality scores [force, distance] of the frame, as the gate reads them
+    gmr_call = lambda: _skill_detect_modalities(  # noqa: E731
+        model, frame_feat[:, :4], frame_feat[:, 4:], one_skill).eps[:, 0]
 
     # Visual k-NN expert.
     weights_arg = None if args.weights == "none" else args.weights
@@ -93,18 +97,28 @@ def main(argv=None):
     rf = gate.net.receptive_field
     window = jnp.asarray(eps[:1, :rf])
     ph, sk = jnp.zeros((1, rf)), jnp.zeros((1, rf), jnp.int32)
-    gate_call = lambda: moe.gate_predict(gate, window, ph, sk).prob[0, -1]  # noqa: E731
+    batch_gate_call = lambda: moe.gate_predict(gate, window, ph, sk).prob[0, -1]  # noqa: E731
+    state = moe.gate_stream_init(gate)
+    for t in range(rf):
+        state, _, _ = moe.gate_stream_step(gate, state, eps[0, t], 0.0, 0)
+    zero_phase, zero_skill = jnp.zeros(()), jnp.zeros((), jnp.int32)
+
+    def gate_call(e_t=jnp.asarray(eps[0, 0])):
+        return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
 
     def fused():
         g = gmr_call()
         v = knn_call()
-        return g, v, gate_call()
+        e_t = jnp.concatenate([g, v.reshape(1), jnp.zeros((1,))])  # force, distance, visual, stage
+        return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
 
     rows = [("GMR expert (per-skill, 1 frame)", median_ms(gmr_call, args.repeats)),
             ("MobileNetV2 features, 224x224", median_ms(extract, args.repeats)),
             (f"k-NN expert (features + two-stage, bank {args.bank_images} frames = "
              f"{args.bank_images * n_patch:,} patches)", median_ms(knn_call, args.repeats)),
-            (f"gate ({rf}-frame causal window)", median_ms(gate_call, args.repeats)),
+            (f"gate online step ({rf}-frame causal window)", median_ms(gate_call, args.repeats)),
+            ("gate_predict on the same window (host-checked)",
+             median_ms(batch_gate_call, args.repeats)),
             ("fused: GMR + k-NN + gate", median_ms(fused, args.repeats))]
     width = max(len(r[0]) for r in rows)
     print(f"{'stage':<{width}}  median ms")

@@ -46,7 +46,7 @@ DEFAULT_FEATURES = {
     },
 }
 
-METRIC_NAMES = ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay")
+METRIC_NAMES = ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay", "event_delay")
 METHODS = ("gate", "wta", "gmr", "visual_knn", "stage_classifier")
 
 
@@ -67,16 +67,18 @@ def _json_safe(obj):
 
 
 def table_markdown(metrics: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
-    """Markdown table in the layout of seed 002's Table I (percent, delay in seconds)."""
-    lines = ["| task | method | accuracy | precision | recall | F1 | F1@50 | delay [s] |",
-             "|---|---|---|---|---|---|---|---|"]
+    """Markdown table in the layout of seed 002's Table I (percent, delays in seconds),
+    with the event delay (``ivadjax.eval.frame_metrics``) beside the paper's delay."""
+    lines = ["| task | method | accuracy | precision | recall | F1 | F1@50 | delay [s] "
+             "| event delay [s] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    sec = lambda d: "n/a" if d is None or not math.isfinite(d) else f"{d:.2f}"  # noqa: E731
     for task, methods in metrics.items():
         for method, m in methods.items():
             pct = [f"{100 * m[k]:.1f}" for k in ("accuracy", "precision", "recall", "f1",
                                                    "f1_at_50")]
-            delay = m["delay"]
-            d = "n/a" if delay is None or not math.isfinite(delay) else f"{delay:.2f}"
-            lines.append(f"| {task} | {method} | " + " | ".join(pct) + f" | {d} |")
+            lines.append(f"| {task} | {method} | " + " | ".join(pct)
+                         + f" | {sec(m['delay'])} | {sec(m.get('event_delay'))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -100,6 +102,23 @@ def _plot(path, episodes, index, outputs, gate_out, expert_names):
     fig.savefig(path, dpi=100)
 
 
+def _save_expert_outputs(path, names, task, splits) -> None:
+    """Writes each split's expert outputs ``[B, T]`` per field and expert, the gate's
+    input ``eps_SPLIT [B, T, E]`` (experts in ``expert_names`` order) and the episode
+    labels, phase, skill and anomaly kinds, as one compressed npz."""
+    arrays = {"expert_names": np.asarray(names), "anomaly_names": np.asarray(task.anomaly_names),
+              "skill_names": np.asarray(task.skill_names)}
+    for split, (ep, gate_in, single) in splits.items():
+        arrays[f"eps_{split}"] = np.stack([np.asarray(gate_in[n].eps) for n in names], -1)
+        for n, o in {**gate_in, **single}.items():
+            for field in ("eps", "pred", "conf"):
+                arrays[f"{split}_{n}_{field}"] = np.asarray(getattr(o, field))
+        for field in ("label", "phase", "skill", "anomaly"):
+            arrays[f"{field}_{split}"] = np.asarray(getattr(ep, field))
+        arrays[f"dt_{split}"] = np.asarray(float(ep.dt))
+    np.savez_compressed(path, **arrays)
+
+
 def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
              tasks: Sequence[str] = ("box_grasp", "pour"), num_train: int = 24,
              num_calib: int = 12, num_stage_train: int = 1000, num_gate_train: int = 2000,
@@ -112,7 +131,8 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
              backbone_input_size: int = 224, quick_backbone_input_size: int = 160,
              knn_k: int = 10, knn_top_images: int = 10, stage_epochs: int = 8,
              gate_epochs: int = 200, gate_early_frames: int = 10,
-             gate_early_weight: float = 3.0, holdout: Mapping[str, str] = None) -> dict:
+             gate_early_weight: float = 3.0, holdout: Mapping[str, str] = None,
+             save_expert_outputs: bool = True) -> dict:
     """Runs the demo and writes its results under ``out_dir``.
 
     Args:
@@ -148,6 +168,11 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
             frames of each episode (``ivadjax.moe.onset_weights``).
         holdout: per task, the anomaly kind left out of the gate's training for the
             generalisation split (default: the task's first anomaly kind).
+        save_expert_outputs: also write ``expert_outputs/TASK.npz``: the experts'
+            per-frame outputs on the gate-training and test episodes with their labels,
+            phase, skill and anomaly kind, so that gate variants can be trained and
+            compared without simulating again (``ivadjax.moe.train_gate`` takes them
+            as they are).
 
     Returns:
         The metrics as written to ``metrics.json``:
@@ -172,6 +197,8 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
             raise ValueError(f"no GMR features configured for task {name!r}")
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
     os.makedirs(os.path.join(out_dir, "detector"), exist_ok=True)
+    if save_expert_outputs:
+        os.makedirs(os.path.join(out_dir, "expert_outputs"), exist_ok=True)
     n_stage = quick_num_stage_train if quick else num_stage_train
     n_gate = quick_num_gate_train if quick else num_gate_train
     n_test = quick_num_test if quick else num_test
@@ -228,6 +255,10 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
                                     epochs=gate_epochs, early_frames=gate_early_frames,
                                     early_weight=gate_early_weight)
         g_out = moe.gate_predict(gate, eps_te, test.phase, test.skill)
+        if save_expert_outputs:
+            _save_expert_outputs(os.path.join(out_dir, "expert_outputs", f"{name}.npz"),
+                                 names, task, {"train": (train, tr_gate_in, tr_single),
+                                               "test": (test, te_gate_in, te_single)})
         _log(f"[{name}] scored the experts and trained the gate: best epoch "
              f"{hist['best_epoch']} of {len(hist['val_loss'])} "
              f"({time.perf_counter() - t0:.0f} s)")

@@ -37,8 +37,8 @@ def _cmd_demo(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     _config.run_demo(args.out, seed=args.seed, quick=args.quick)
     _save_operative(args.out)
-    print(f"results written to {args.out}/ (metrics.json, table.md, plots/, "
-          "operative_config.gin)")
+    print(f"results written to {args.out}/ (metrics.json, table.md, plots/, detector/, "
+          "expert_outputs/, operative_config.gin)")
     return 0
 
 

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from ivadjax.cli import main
@@ -22,7 +23,8 @@ def test_demo_writes_results(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     for method in ("gate", "wta", "gmr", "visual_knn", "stage_classifier"):
         m = metrics["box_grasp"][method]
-        for name in ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay"):
+        for name in ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay",
+                     "event_delay"):
             assert name in m
         assert 0.0 <= m["f1"] <= 1.0
     assert metrics["box_grasp"]["generalisation"]["held_out"] == "missed_box"
@@ -30,6 +32,9 @@ def test_demo_writes_results(tmp_path):
     table = (out / "table.md").read_text()
     assert "| box_grasp | gate |" in table and "| box_grasp | wta |" in table
     assert any(p.endswith(".png") for p in os.listdir(out / "plots"))
+    saved = np.load(out / "expert_outputs" / "box_grasp.npz")
+    assert saved["eps_train"].shape == (8, saved["label_train"].shape[1], 4)
+    assert list(saved["expert_names"]) == list(metrics["box_grasp"]["gate"]["calibration"])
     assert (out / "detector" / "box_grasp.msgpack").stat().st_size > 0
     assert json.loads((out / "detector" / "box_grasp.json").read_text())["experts"]
 

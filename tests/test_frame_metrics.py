@@ -34,10 +34,46 @@ def test_event_f1_at_50_and_delay_hand_case():
     assert (m["anomalous"], m["detected"], m["missed"], m["false_alarms"]) == (3, 2, 1, 1)
 
 
+def _event_delay_reference(pred, label, dt):
+    """Direct loop over the definition in ivadjax/eval/_frame_metrics.py."""
+    delays, early = [], 0
+    for p, lab in zip(pred, label):
+        both = np.flatnonzero(p & lab)
+        if both.size == 0:
+            continue
+        start = both[0]
+        while start > 0 and p[start - 1]:
+            start -= 1
+        delays.append((start - np.flatnonzero(lab)[0]) * dt)
+        early += int(np.flatnonzero(p)[0] < start)
+    return (float(np.mean(delays)) if delays else math.nan), early
+
+
+def test_event_delay_separates_false_alarms_from_early_detections():
+    t = 30
+    label = np.zeros((3, t), bool); pred = np.zeros((3, t), bool)
+    label[0, 10:] = True; pred[0, 2:4] = True; pred[0, 12:] = True   # false alarm, then +2
+    label[1, 10:] = True; pred[1, 6:] = True                         # early run into it: -4
+    label[2, 10:20] = True; pred[2, 1] = True                        # alarm only before it
+    m = frame_metrics(pred, label, dt=0.1)
+    assert m["delay"] == pytest.approx(((2 - 10) + (6 - 10) + (1 - 10)) / 3 * 0.1)
+    assert m["event_delay"] == pytest.approx(((12 - 10) + (6 - 10)) / 2 * 0.1)
+    assert m["early_false_alarms"] == 1
+    rng = np.random.default_rng(3)
+    label = np.zeros((40, 60), bool)
+    for i, (a, b) in enumerate(rng.integers(0, 60, (40, 2))):
+        label[i, min(a, b):max(a, b) + 1] = i % 4 != 0                # some normal episodes
+    pred = np.asarray(majority_filter(rng.random((40, 60)) < 0.3, 3))
+    m = frame_metrics(pred, label, dt=0.02)
+    ref_delay, ref_early = _event_delay_reference(pred, label, 0.02)
+    assert m["event_delay"] == pytest.approx(ref_delay)
+    assert m["early_false_alarms"] == ref_early
+
+
 def test_delay_nan_when_nothing_detected_and_bad_input():
     label = np.zeros((2, 5), bool); label[0, 2:] = True
     m = frame_metrics(np.zeros((2, 5), bool), label, dt=0.1)
-    assert math.isnan(m["delay"]) and m["detected"] == 0
+    assert math.isnan(m["delay"]) and math.isnan(m["event_delay"]) and m["detected"] == 0
     with pytest.raises(ValueError, match="same shape"):
         frame_metrics(np.zeros((2, 4), bool), label, dt=0.1)
     with pytest.raises(ValueError, match="dt must be"):

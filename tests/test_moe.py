@@ -1,6 +1,7 @@
 """Fusion rules, the visual experts' decision rules and the learned gate."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -98,6 +99,25 @@ def test_gate_is_causal(trained):
     changed = np.asarray(moe.gate_predict(gate, eps2, phase, skill).prob)
     np.testing.assert_array_equal(changed[:, :30], base[:, :30])
     assert not np.allclose(changed[:, 30:], base[:, 30:])
+
+
+def test_gate_stream_matches_whole_episode(trained):
+    gate, _ = trained
+    eps, _, phase, skill = synthetic(4, b=1, t=40)
+    whole = moe.gate_predict(gate, eps, phase, skill)
+    state = moe.gate_stream_init(gate)
+    probs, weights = [], []
+    for t in range(eps.shape[1]):  # shorter and longer than the receptive field (16)
+        state, p, w = moe.gate_stream_step(gate, state, eps[0, t], phase[0, t], int(skill[0, t]))
+        probs.append(float(p)); weights.append(np.asarray(w))
+    np.testing.assert_allclose(probs, np.asarray(whole.prob)[0], atol=2e-6)
+    np.testing.assert_allclose(np.stack(weights), np.asarray(whole.weights)[0], atol=2e-6)
+    with pytest.raises(ValueError, match="skill_t must be an integer"):
+        moe.gate_stream_step(gate, state, eps[0, 0], 0.0, 1)
+    with pytest.raises(ValueError, match="eps_t must be 2 finite"):
+        moe.gate_stream_step(gate, state, np.array([np.nan, 0.0]), 0.0, 0)
+    with pytest.raises(ValueError, match="eps_t must be 2 finite"):
+        moe.gate_stream_step(gate, state, jnp.zeros(3), 0.0, 0)
 
 
 def test_gate_training_is_deterministic_and_checks_input():

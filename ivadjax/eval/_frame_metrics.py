@@ -13,6 +13,14 @@ Definitions (per task, pooled over its episodes ``[B, T]``):
   the alarm came early. Anomalous episodes without any alarm are counted in
   ``missed`` and left out of the mean; with none detected the delay is NaN (and
   ``detected`` is 0).
+- event_delay: the delay of the alarm that actually meets the anomaly. Over anomalous
+  episodes where some predicted frame is also a ground-truth frame, the mean of
+  (first frame of the run of consecutive predicted frames that holds the first such
+  frame - first ground-truth frame) * dt. An alarm that ends before the anomaly
+  starts is a false alarm, not an early detection: ``delay`` counts it as early,
+  ``event_delay`` does not. An alarm that starts early and lasts into the anomaly
+  counts as early in both. ``early_false_alarms`` counts the anomalous episodes
+  with such a separate alarm before their detection.
 """
 
 from __future__ import annotations
@@ -52,8 +60,9 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
 
     Returns:
         dict with ``accuracy, precision, recall, f1, f1_at_50`` (floats in [0, 1]),
-        ``delay`` (seconds, NaN if nothing was detected), and the counts
-        ``episodes, anomalous, detected, missed, false_alarms``.
+        ``delay`` and ``event_delay`` (seconds, NaN if nothing was detected), and the
+        counts ``episodes, anomalous, detected, missed, false_alarms,
+        early_false_alarms`` (definitions in the module docstring).
     """
     pred = _as_bool_bt("pred", pred)
     label = _as_bool_bt("label", label)
@@ -77,6 +86,13 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
     det = anomalous & alarmed
     first_pred = np.argmax(pred, axis=1); first_gt = np.argmax(label, axis=1)
     delays = (first_pred - first_gt)[det] * float(dt)
+    # the run of alarms holding the first alarmed ground-truth frame, and its start
+    hit = np.any(pred & label, axis=1)
+    first_hit = np.argmax(pred & label, axis=1)
+    idx = np.arange(pred.shape[1])
+    last_off = np.maximum.accumulate(np.where(pred, -1, idx[None]), axis=1)  # [B, T]
+    run_start = last_off[np.arange(pred.shape[0]), first_hit] + 1
+    event_delays = (run_start - first_gt)[hit] * float(dt)
     return {
         "accuracy": (tp + tn) / pred.size,
         "precision": precision,
@@ -84,11 +100,13 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
         "f1": f1,
         "f1_at_50": f1_50,
         "delay": float(np.mean(delays)) if delays.size else math.nan,
+        "event_delay": float(np.mean(event_delays)) if event_delays.size else math.nan,
         "episodes": int(pred.shape[0]),
         "anomalous": int(np.sum(anomalous)),
         "detected": int(np.sum(det)),
         "missed": int(np.sum(anomalous & ~alarmed)),
         "false_alarms": int(np.sum(~anomalous & alarmed)),
+        "early_false_alarms": int(np.sum(hit & (first_pred < run_start))),
     }
 
 

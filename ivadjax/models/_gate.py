@@ -32,13 +32,20 @@ class CausalGateNet(nn.Module):
     layers: int = 2
 
     @nn.compact
-    def __call__(self, x):
-        """Maps ``x[B, T, F]`` to mixture logits ``[B, T, E]``."""
+    def __call__(self, x, valid=None):
+        """Maps ``x[B, T, F]`` to mixture logits ``[B, T, E]``.
+
+        ``valid`` (``[B, T]`` bool, optional) marks the frames that exist; the others
+        (a window's slots before an episode's first frame) are zeroed at every layer's
+        input, exactly like the left padding, so a sliding window of the last
+        ``receptive_field`` frames gives the same output as the whole episode.
+        """
+        mask = (lambda h: h) if valid is None else (lambda h: h * valid[..., None])  # noqa: E731
         h = x
         for i in range(self.layers):
             d = self.kernel ** i
             h = nn.Conv(self.hidden, (self.kernel,), kernel_dilation=(d,),
-                        padding=(((self.kernel - 1) * d, 0),), name=f"conv{i}")(h)
+                        padding=(((self.kernel - 1) * d, 0),), name=f"conv{i}")(mask(h))
             h = nn.gelu(h)
         return nn.Dense(self.num_experts, name="logits",
                         kernel_init=nn.initializers.zeros)(h)  # uniform mixture at init

@@ -18,6 +18,9 @@ mixture weights ``w_e(t)``; the fused anomaly probability is
 so the weights say which expert drove an alarm. The frame-wise binary cross-entropy
 of ``p`` is minimised with optax over vmapped episodes; its gradient reaches the
 network and every ``s_e`` and ``alpha_e``, so thresholds are learned, not hand-set.
+
+Online, ``gate_stream_step`` runs the same network frame by frame over a window of
+the last ``receptive_field`` frames (state ``GateStream``), with the same outputs.
 """
 
 from __future__ import annotations
@@ -35,8 +38,8 @@ import optax
 from ivadjax._checks import as_float_array, check_positive_int
 from ivadjax.models._gate import CausalGateNet
 
-__all__ = ["Gate", "GateOutput", "train_gate", "gate_predict", "gate_calibration",
-           "onset_weights"]
+__all__ = ["Gate", "GateOutput", "GateStream", "train_gate", "gate_predict",
+           "gate_calibration", "onset_weights", "gate_stream_init", "gate_stream_step"]
 
 _EPS = 1e-6
 
@@ -87,12 +90,12 @@ def _calibrate(eps, log_scale, log_alpha):
     return e, jax.nn.sigmoid(alpha * (e - 1.0)), jax.nn.sigmoid(alpha * jnp.abs(e - 1.0))
 
 
-def _forward(params, net: CausalGateNet, eps, phase, skill, num_skills: int):
+def _forward(params, net: CausalGateNet, eps, phase, skill, num_skills: int, valid=None):
     """eps ``[B, T, E]``, phase ``[B, T]``, skill ``[B, T]`` -> (prob, weights, p_e)."""
     e, p, c = _calibrate(eps, params["log_scale"], params["log_alpha"])
     feats = jnp.concatenate([jnp.log(e + 1e-3), p, c, phase[..., None],
                              jax.nn.one_hot(skill, num_skills, dtype=eps.dtype)], axis=-1)
-    weights = jax.nn.softmax(net.apply(params["net"], feats), axis=-1)
+    weights = jax.nn.softmax(net.apply(params["net"], feats, valid), axis=-1)
     return jnp.sum(weights * p, axis=-1), weights, p
 
 
@@ -277,3 +280,65 @@ def gate_calibration(gate: Gate) -> dict:
     a = np.exp(np.asarray(gate.params["log_alpha"]))
     return {n: {"threshold_scale": float(s[i]), "alpha": float(a[i])}
             for i, n in enumerate(gate.expert_names)}
+
+
+class GateStream(NamedTuple):
+    """State of the online gate: the last R frames (R = the network's receptive field).
+
+    Attributes:
+        eps: ``[R, E]`` expert scores, oldest first.
+        phase: ``[R]``; skill: ``[R]`` int32.
+        valid: ``[R]`` bool, False for slots before the first frame.
+    """
+
+    eps: jax.Array
+    phase: jax.Array
+    skill: jax.Array
+    valid: jax.Array
+
+
+def gate_stream_init(gate: Gate) -> GateStream:
+    """The empty state before an execution's first frame."""
+    r, e = gate.net.receptive_field, len(gate.expert_names)
+    return GateStream(eps=jnp.zeros((r, e), jnp.float32), phase=jnp.zeros((r,), jnp.float32),
+                      skill=jnp.zeros((r,), jnp.int32), valid=jnp.zeros((r,), bool))
+
+
+@jax.jit
+def _stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
+    push = lambda buf, x: jnp.concatenate([buf[1:], jnp.asarray(x, buf.dtype)[None]])  # noqa: E731
+    state = GateStream(eps=push(state.eps, eps_t), phase=push(state.phase, phase_t),
+                       skill=push(state.skill, skill_t), valid=push(state.valid, True))
+    prob, w, p = _forward(gate.params, gate.net, state.eps[None], state.phase[None],
+                          state.skill[None], gate.num_skills, state.valid[None])
+    return state, prob[0, -1], w[0, -1]
+
+
+def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
+    """One frame of the gate online: the same output as ``gate_predict`` on the whole
+    execution so far, from the last ``receptive_field`` frames only, in one compiled
+    call with no host synchronisation (for a robot's control loop).
+
+    Args:
+        gate: a trained ``Gate``.
+        state: from ``gate_stream_init`` or the previous step.
+        eps_t: ``[E]`` this frame's expert scores; phase_t: scalar; skill_t: scalar int.
+            Host values (Python or numpy) are checked here at no device cost; values
+            already on the device are taken as they are (a skill outside
+            ``[0, num_skills)`` then reads as no skill).
+
+    Returns:
+        ``(state, prob, weights)``: the new state, the fused probability (scalar) and
+        the mixture weights ``[E]`` at this frame.
+    """
+    e = len(gate.expert_names)
+    if np.shape(eps_t) != (e,) or not (isinstance(eps_t, jax.Array)
+                                       or np.isfinite(np.asarray(eps_t, np.float32)).all()):
+        raise ValueError(f"eps_t must be {e} finite expert scores ({list(gate.expert_names)}), "
+                         f"got shape {np.shape(eps_t)}")
+    if not isinstance(skill_t, jax.Array):
+        if not (np.ndim(skill_t) == 0 and float(skill_t).is_integer()
+                and 0 <= int(skill_t) < gate.num_skills):
+            raise ValueError(f"skill_t must be an integer in [0, {gate.num_skills}), "
+                             f"got {skill_t!r}")
+    return _stream_step(gate, state, eps_t, phase_t, skill_t)
