@@ -94,6 +94,23 @@ def test_evaluate_image_folder(mvtec_folder, tmp_path, mode):
     assert len((out / "scores.csv").read_text().splitlines()) == 9
 
 
+def test_unlabelled_test_images_are_scored_but_not_counted(mvtec_folder, tmp_path):
+    import shutil
+
+    root = tmp_path / "category"
+    shutil.copytree(mvtec_folder, root)
+    # An image straight in test/ (no defect folder, so no label) that looks defective:
+    # counted as a normal image, it would pull the image AUROC below 1.
+    odd = _texture(np.random.default_rng(7))
+    odd[8:40, 8:40] = (250, 20, 250)
+    cv2.imwrite(str(root / "test" / "loose.png"), odd)
+    m = ev.evaluate_image_folder(root, tmp_path / "out", backbone=PooledColour(), k=3,
+                                 top_images=4, image_size=SIZE, overlays=False, progress=False)
+    assert m["num_test"] == 9 and m["num_anomalous"] == 4
+    assert m["image_auroc"] == 1.0 and m["per_defect_image_auroc"] == {"scratch": 1.0}
+    assert "loose.png" in (tmp_path / "out" / "scores.csv").read_text()
+
+
 def test_evaluate_image_folder_with_registry_backbone(mvtec_folder, tmp_path):
     models = pytest.importorskip("ivadjax.models")
     if not hasattr(models, "get_backbone"):

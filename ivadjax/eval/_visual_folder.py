@@ -152,6 +152,9 @@ def evaluate_image_folder(
     maps = np.concatenate(maps)  # [N_test, S, S]
     scores = np.concatenate(scores)  # [N_test]
     labels = np.array([t.label for t in layout.test], bool)
+    # Images lying directly in test/ have no defect folder, hence no label: scored and
+    # listed in scores.csv, but left out of every metric.
+    labelled = np.array([t.defect != "" for t in layout.test], bool)
 
     metrics: Dict[str, Any] = {
         "root": os.path.abspath(os.fspath(root)),
@@ -167,20 +170,20 @@ def evaluate_image_folder(
         "num_test": len(layout.test),
         "num_anomalous": int(labels.sum()),
     }
-    if 0 < labels.sum() < labels.size:
-        metrics["image_auroc"] = M.roc_auc(scores, labels)
-        metrics["image_ap"] = M.pr_auc(scores, labels)
-        metrics["f1_optimal"] = M.f1_optimal_threshold(scores, labels)._asdict()
+    ls, ll = scores[labelled], labels[labelled]
+    if 0 < ll.sum() < ll.size:
+        metrics["image_auroc"] = M.roc_auc(ls, ll)
+        metrics["image_ap"] = M.pr_auc(ls, ll)
+        metrics["f1_optimal"] = M.f1_optimal_threshold(ls, ll)._asdict()
         defects = sorted({t.defect for t in layout.test if t.label})
-        normal = ~labels & np.array([t.defect != "" for t in layout.test])
+        normal = ~labels & labelled
         per = {}
-        for d in defects:
-            sel = normal | np.array([t.defect == d for t in layout.test])
-            if normal.any():
+        if normal.any():
+            for d in defects:
+                sel = normal | np.array([t.defect == d for t in layout.test])
                 per[d] = M.roc_auc(scores[sel], labels[sel])
         metrics["per_defect_image_auroc"] = per
     if layout.has_masks:
-        labelled = np.array([t.defect != "" for t in layout.test])
         masks = np.zeros((int(labelled.sum()), image_size, image_size), bool)
         for j, t in enumerate(t for t in layout.test if t.defect != ""):
             if t.mask_path is not None:
