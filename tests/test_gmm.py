@@ -57,9 +57,12 @@ def test_log_prob_far_from_origin_is_precise():
     w, mu, cov = random_params(3, 3, 4)
     mu = mu + 1e3
     x = mu[0] + np.random.default_rng(2).normal(size=(32, 4))
+    # The reference sees the same float32 values as the code, so only the arithmetic
+    # differs: the centred form is within ~1e-6, an uncentred one off by ~5e-4.
+    w, mu, cov, x = (np.asarray(a, np.float32).astype(np.float64) for a in (w, mu, cov, x))
     g = G.make_gmm(w, mu, cov)
     ref = logsumexp(scipy_log_prob(w, mu, cov, x), axis=1)
-    np.testing.assert_allclose(G.log_prob(g, x), ref, rtol=1e-4, atol=1e-2)
+    np.testing.assert_allclose(G.log_prob(g, x), ref, rtol=0, atol=2e-5)
 
 
 @pytest.mark.parametrize("cov_type", ["full", "diag"])

@@ -94,6 +94,10 @@ def test_extract_traces_once_per_shape(random_backbones):
         pytest.skip("this jax version does not expose the jit cache size")
     bb.extract(_images())
     before = fn._cache_size()
+    # extract() ran through this very cached function (a jit rebuilt per call would
+    # leave it uncalled, at size 0).
+    assert before >= 1
+    assert _extract_fn(bb.name, bb.input_size, bb.module_kwargs) is fn
     for seed in range(3):
         bb.extract(_images(seed=seed))
     # A second Backbone of the same architecture reuses the compiled function.

@@ -186,7 +186,7 @@ def test_normal_episodes_unlabelled_and_varied(box_eps):
 def test_box_labels_start_after_onset_and_respect_persistence(box_eps, kind):
     ep = box_eps
     T = ep.num_steps
-    persistent = _box_grasp.PERSISTENT[BOX_KINDS.index(kind)]
+    persistent = kind in ("missed_box", "locked_slide")  # as documented in docs/sim.md
     for i in _by_kind(ep, kind):
         lab = np.asarray(ep.label[i])
         onset = int(ep.onset[i])

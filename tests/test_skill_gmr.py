@@ -40,6 +40,9 @@ def test_skill_detectors_match_single_fits_and_detect():
     assert out.pred.shape == (6, 60)
     pred = np.asarray(out.pred)
     assert pred[:, 36:44].mean() > 0.9 and pred[:, :30].mean() < 0.1
+    # the normal frames of skill b after the push stay clean (skill a's detector on
+    # them would flag nearly all)
+    assert pred[:, 47:].mean() < 0.1
 
 
 def test_skill_gmr_errors():
