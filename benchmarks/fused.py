@@ -8,6 +8,10 @@ expert scores). Each piece is jitted once and timed separately and together (med
 of many calls, after warm-up). ``gate_predict`` on the same window is timed too: it
 checks its inputs on the host, which costs a device synchronisation per call.
 
+The gate reads four experts; the stage classifier's score enters as a constant here
+(the fused figure is GMR + k-NN + gate, as the latency target names it, without the
+stage CNN).
+
 The memory bank holds unit random vectors of the real shape (``--bank-images``
 frames x 196 patches x 512 channels, as MobileNetV2 gives); the search cost depends
 on the sizes only. The GMR and gate parameters are fitted on small synthetic data.
@@ -102,6 +106,7 @@ def main(argv=None):
     for t in range(rf):
         state, _, _ = moe.gate_stream_step(gate, state, eps[0, t], 0.0, 0)
     zero_phase, zero_skill = jnp.zeros(()), jnp.zeros((), jnp.int32)
+    stage_eps = jnp.zeros((1,))
 
     def gate_call(e_t=jnp.asarray(eps[0, 0])):
         return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
@@ -109,7 +114,7 @@ def main(argv=None):
     def fused():
         g = gmr_call()
         v = knn_call()
-        e_t = jnp.concatenate([g, v.reshape(1), jnp.zeros((1,))])  # force, distance, visual, stage
+        e_t = jnp.concatenate([g, v.reshape(1), stage_eps])  # force, distance, visual, stage
         return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
 
     rows = [("GMR expert (per-skill, 1 frame)", median_ms(gmr_call, args.repeats)),
@@ -119,7 +124,8 @@ def main(argv=None):
             (f"gate online step ({rf}-frame causal window)", median_ms(gate_call, args.repeats)),
             ("gate_predict on the same window (host-checked)",
              median_ms(batch_gate_call, args.repeats)),
-            ("fused: GMR + k-NN + gate", median_ms(fused, args.repeats))]
+            ("fused: GMR + k-NN + gate (stage expert not included)",
+             median_ms(fused, args.repeats))]
     width = max(len(r[0]) for r in rows)
     print(f"{'stage':<{width}}  median ms")
     for name, ms in rows:

@@ -85,7 +85,9 @@ def bench_search(m: int, q: int, c: int, k: int, repeats: int):
     queries = _unit(rng.standard_normal((q, c))).astype(np.float32)
     bank_j, queries_j = jnp.asarray(bank), jnp.asarray(queries)
 
-    naive = jax.jit(lambda a, b: jax.lax.top_k(a @ b.T, k))
+    # Full float32 products like ivadjax's search (the default would be TF32 on GPUs).
+    naive = jax.jit(lambda a, b: jax.lax.top_k(
+        jnp.dot(a, b.T, precision=jax.lax.Precision.HIGHEST), k))
     fns = {}
     if faiss is not None:
         index = faiss.IndexFlatIP(c)

@@ -108,8 +108,8 @@ def _save_expert_outputs(path, names, task, splits) -> None:
     labels, phase, skill and anomaly kinds, as one compressed npz."""
     arrays = {"expert_names": np.asarray(names), "anomaly_names": np.asarray(task.anomaly_names),
               "skill_names": np.asarray(task.skill_names)}
-    for split, (ep, gate_in, single) in splits.items():
-        arrays[f"eps_{split}"] = np.stack([np.asarray(gate_in[n].eps) for n in names], -1)
+    for split, (ep, eps, gate_in, single) in splits.items():
+        arrays[f"eps_{split}"] = eps
         for n, o in {**gate_in, **single}.items():
             for field in ("eps", "pred", "conf"):
                 arrays[f"{split}_{n}_{field}"] = np.asarray(getattr(o, field))
@@ -183,6 +183,7 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
 
     from ivadjax import eval as ev
     from ivadjax import gmm, models, moe, sim
+    from ivadjax.gmm._detector import _fuse_modalities
 
     num_components = dict({"box_grasp": 2, "pour": 10}, **(num_components or {}))
     features = dict(DEFAULT_FEATURES, **(features or {}))
@@ -195,6 +196,10 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
     for name in tasks:
         if name not in features:
             raise ValueError(f"no GMR features configured for task {name!r}")
+        kinds = sim.make_task(name).anomaly_names[1:]
+        if (holdout or {}).get(name, kinds[0]) not in kinds:
+            raise ValueError(f"holdout for {name!r} must be one of {list(kinds)}, "
+                             f"got {holdout[name]!r}")
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
     os.makedirs(os.path.join(out_dir, "detector"), exist_ok=True)
     if save_expert_outputs:
@@ -226,7 +231,7 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
         spec = features[name]
         gmr_model = gmm.fit_skill_gmr(demos, inputs=spec["inputs"],
                                       modalities=spec["modalities"],
-                                      num_components=num_components.get(name, 2), key=keys[4],
+                                      num_components=num_components[name], key=keys[4],
                                       alpha=alpha, threshold_quantile=threshold_quantile)
         knn_model = moe.fit_visual_knn(demos, calib, bb, k=knn_k, top_images=knn_top_images,
                                        alpha=alpha, threshold_quantile=threshold_quantile)
@@ -236,7 +241,10 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
 
         def experts(ep):
             per = gmm.skill_gmr_detect_modalities(gmr_model, ep)
-            single = {"gmr": gmm.skill_gmr_detect(gmr_model, ep),
+            # the fused GMR expert from its modalities, as gmm.skill_gmr_detect does
+            fused_gmr = _fuse_modalities(moe.ExpertOutput(
+                *(np.stack(f) for f in zip(*per.values()))))
+            single = {"gmr": fused_gmr,
                       "visual_knn": moe.visual_knn_detect(knn_model, bb, ep),
                       "stage_classifier": moe.stage_expert_detect(stage_model, ep)}
             gate_in = {f"gmr_{m}": o for m, o in per.items()}
@@ -257,14 +265,14 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
         g_out = moe.gate_predict(gate, eps_te, test.phase, test.skill)
         if save_expert_outputs:
             _save_expert_outputs(os.path.join(out_dir, "expert_outputs", f"{name}.npz"),
-                                 names, task, {"train": (train, tr_gate_in, tr_single),
-                                               "test": (test, te_gate_in, te_single)})
+                                 names, task, {"train": (train, eps_tr, tr_gate_in, tr_single),
+                                               "test": (test, eps_te, te_gate_in, te_single)})
         _log(f"[{name}] scored the experts and trained the gate: best epoch "
              f"{hist['best_epoch']} of {len(hist['val_loss'])} "
              f"({time.perf_counter() - t0:.0f} s)")
 
         # --- fusion and evaluation
-        wta_pred, wta_conf = moe.winner_takes_all(
+        wta_pred, _ = moe.winner_takes_all(
             [te_single["gmr"], te_single["visual_knn"], te_single["stage_classifier"]])
         raw = {"gate": g_out.pred, "wta": wta_pred,
                **{k: v.pred for k, v in te_single.items()}}
@@ -284,9 +292,6 @@ def run_demo(out_dir: str, *, seed: int = 0, quick: bool = False,
 
         # --- generalisation: the gate trained without one anomaly kind
         held = (holdout or {}).get(name, task.anomaly_names[1])
-        if held not in task.anomaly_names[1:]:
-            raise ValueError(f"holdout for {name!r} must be one of {list(task.anomaly_names[1:])}, "
-                             f"got {held!r}")
         h_idx = task.anomaly_names.index(held)
         keep = np.asarray(train.anomaly) != h_idx
         gate_h, _ = moe.train_gate(eps_tr[keep], np.asarray(train.label)[keep],

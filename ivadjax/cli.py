@@ -33,9 +33,12 @@ def _save_operative(out_dir: str) -> None:
 def _cmd_demo(args) -> int:
     from ivadjax import _config
 
-    _config.parse([_config.default_config("demo"), *args.gin], args.gin_param)
-    os.makedirs(args.out, exist_ok=True)
-    _config.run_demo(args.out, seed=args.seed, quick=args.quick)
+    # --seed and --quick are gin bindings too, so that the saved operative config
+    # reproduces the run (and 'run_demo.seed = S' from a gin file works without them).
+    flags = ([f"run_demo.seed = {args.seed}"] if args.seed is not None else []) \
+        + (["run_demo.quick = True"] if args.quick else [])
+    _config.parse([_config.default_config("demo"), *args.gin], [*args.gin_param, *flags])
+    _config.run_demo(args.out)
     _save_operative(args.out)
     print(f"results written to {args.out}/ (metrics.json, table.md, plots/, detector/, "
           "expert_outputs/, operative_config.gin)")
@@ -83,8 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="simulate tasks, fit the experts, evaluate, write results")
-    d.add_argument("--quick", action="store_true", help="fewer test episodes")
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--quick", action="store_true",
+                   help="fewer training and test episodes and a smaller backbone input")
+    d.add_argument("--seed", type=int, default=None, help="seed (default: the config's, 0)")
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     _add_gin(d)
     d.set_defaults(func=_cmd_demo)

@@ -28,7 +28,9 @@ def test_demo_writes_results(tmp_path):
             assert name in m
         assert 0.0 <= m["f1"] <= 1.0
     assert metrics["box_grasp"]["generalisation"]["held_out"] == "missed_box"
-    assert "run_demo.num_train = 4" in (out / "operative_config.gin").read_text()
+    operative = (out / "operative_config.gin").read_text()
+    assert "run_demo.num_train = 4" in operative
+    assert "run_demo.seed = 3" in operative and "run_demo.quick = True" in operative
     table = (out / "table.md").read_text()
     assert "| box_grasp | gate |" in table and "| box_grasp | wta |" in table
     assert any(p.endswith(".png") for p in os.listdir(out / "plots"))

@@ -70,6 +70,16 @@ def roc_auc(scores, labels) -> float:
     return float(np.trapezoid(tpr, fpr) if hasattr(np, "trapezoid") else np.trapz(tpr, fpr))
 
 
+def _pr_curve(scores, labels, who: str):
+    """Precision, recall and threshold at every distinct score (descending), as
+    scikit-learn's ``precision_recall_curve`` before its final (1, 0) point."""
+    s, y = _prepare(scores, labels)
+    if not y.any():
+        raise ValueError(f"{who} needs at least one positive label")
+    fps, tps, thr = _binary_clf_curve(s, y)
+    return tps / (tps + fps), tps / tps[-1], thr
+
+
 def pr_auc(scores, labels) -> float:
     """Area under the precision-recall curve as average precision (AP).
 
@@ -86,12 +96,7 @@ def pr_auc(scores, labels) -> float:
     Raises:
         ValueError: mismatched sizes, NaN scores, or no positive label.
     """
-    s, y = _prepare(scores, labels)
-    if not y.any():
-        raise ValueError("pr_auc needs at least one positive label")
-    fps, tps, _ = _binary_clf_curve(s, y)
-    precision = tps / (tps + fps)
-    recall = tps / tps[-1]
+    precision, recall, _ = _pr_curve(scores, labels, "pr_auc")
     return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
 
 
@@ -220,12 +225,7 @@ def f1_optimal_threshold(scores, labels) -> F1Threshold:
         ``score >= threshold``), its F1, precision and recall. Ties in F1 go to the
         higher threshold.
     """
-    s, y = _prepare(scores, labels)
-    if not y.any():
-        raise ValueError("f1_optimal_threshold needs at least one positive label")
-    fps, tps, thr = _binary_clf_curve(s, y)
-    precision = tps / (tps + fps)
-    recall = tps / tps[-1]
+    precision, recall, thr = _pr_curve(scores, labels, "f1_optimal_threshold")
     denom = precision + recall
     f1 = np.where(denom > 0, 2 * precision * recall / np.where(denom > 0, denom, 1.0), 0.0)
     j = int(np.argmax(f1))
