@@ -1,0 +1,256 @@
+"""One minibatch trainer for every learned part (the gate, the stage classifier).
+
+An epoch is one compiled ``lax.scan`` over shuffled minibatches of training
+examples with AdamW (``optax.inject_hyperparams``, so that the learning rate and the
+weight decay are values in the optimiser state, not constants of the program: a
+sweep vmaps over them), followed by the validation loss. Early stopping keeps the
+parameters of the best validation epoch; the bookkeeping runs on the device inside
+the same compiled step, so the whole trainer vmaps over sweep points and a vmapped
+sweep gives, point by point, what a sequential run gives.
+
+With ``checkpoint_dir`` the trainer state is written through orbax every
+``checkpoint_every`` epochs; a call with the same arguments and folder resumes from
+the newest checkpoint and ends where an uninterrupted run ends (each epoch's
+shuffling key is ``fold_in(key, epoch)``, independent of where a run started).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ivadjax._checks import check_int, check_key
+
+__all__ = ["TrainConfig", "TrainState", "fit", "make_optimizer", "init_state"]
+
+
+class TrainConfig(NamedTuple):
+    """Static settings of a training run (hashable; fixes the compiled program).
+
+    Attributes:
+        epochs: maximum number of epochs.
+        batch_size: training examples per minibatch.
+        patience: epochs without a better validation loss before stopping.
+        checkpoint_every: epochs between checkpoints (with ``checkpoint_dir``).
+    """
+
+    epochs: int = 100
+    batch_size: int = 64
+    patience: int = 20
+    checkpoint_every: int = 10
+
+
+class TrainState(NamedTuple):
+    """Device-side trainer state (a pytree; a leading sweep axis when vmapped).
+
+    Attributes:
+        params: current parameters.
+        opt_state: optimiser state (holds the learning rate and weight decay).
+        best_params: parameters of the best validation epoch so far.
+        best_val: ``[]`` best validation loss (``inf`` before the first epoch).
+        best_epoch: ``[]`` int32 epoch of ``best_params`` (-1 before the first).
+        since: ``[]`` int32 epochs since the best one.
+        stopped: ``[]`` bool, patience ran out (later epochs change nothing kept).
+        epoch: ``[]`` int32 epochs done.
+    """
+
+    params: Any
+    opt_state: Any
+    best_params: Any
+    best_val: jax.Array
+    best_epoch: jax.Array
+    since: jax.Array
+    stopped: jax.Array
+    epoch: jax.Array
+
+
+def make_optimizer(learning_rate, weight_decay, decay_mask: Optional[Callable] = None):
+    """AdamW with its learning rate and weight decay as state (vmappable values).
+
+    Args:
+        learning_rate, weight_decay: scalars (Python floats or traced values).
+        decay_mask: ``params -> pytree of bool``: which leaves get weight decay
+            (e.g. not the calibration parameters); ``None`` decays every leaf.
+    """
+    return optax.inject_hyperparams(optax.adamw, static_args=("mask",))(
+        learning_rate=learning_rate, weight_decay=weight_decay, mask=decay_mask)
+
+
+def init_state(params, learning_rate, weight_decay, decay_mask=None) -> TrainState:
+    """The trainer state before the first epoch (vmap it over sweep points)."""
+    opt = make_optimizer(learning_rate, weight_decay, decay_mask)
+    return TrainState(params=params, opt_state=opt.init(params), best_params=params,
+                      best_val=jnp.asarray(jnp.inf, jnp.float32),
+                      best_epoch=jnp.asarray(-1, jnp.int32), since=jnp.asarray(0, jnp.int32),
+                      stopped=jnp.asarray(False), epoch=jnp.asarray(0, jnp.int32))
+
+
+def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
+           batch_size, patience, decay_mask):
+    """One epoch for one sweep point: shuffled minibatch steps, validation, selection."""
+    opt = make_optimizer(0.0, 0.0, decay_mask)  # the values in opt_state are the ones used
+    perm = jax.random.permutation(jax.random.fold_in(key, state.epoch), train_idx)
+    batches = perm[: n_batches * batch_size].reshape(n_batches, batch_size)
+    loss = lambda p, idx: loss_fn(p, data, idx, static)  # noqa: E731
+
+    def step(carry, idx):
+        p, o = carry
+        value, grad = jax.value_and_grad(loss)(p, idx)
+        upd, o = opt.update(grad, o, p)
+        return (optax.apply_updates(p, upd), o), value
+
+    (params, opt_state), losses = jax.lax.scan(step, (state.params, state.opt_state), batches)
+    val = loss(params, val_idx)
+    better = (val < state.best_val - 1e-6) & ~state.stopped
+    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)  # noqa: E731
+    since = jnp.where(better, 0, state.since + 1)
+    new = TrainState(params=params, opt_state=opt_state,
+                     best_params=pick(params, state.best_params),
+                     best_val=jnp.where(better, val, state.best_val),
+                     best_epoch=jnp.where(better, state.epoch, state.best_epoch),
+                     since=since, stopped=state.stopped | (since >= patience),
+                     epoch=state.epoch + 1)
+    return new, jnp.mean(losses), val
+
+
+@functools.partial(jax.jit, static_argnames=("loss_fn", "static", "n_batches", "batch_size",
+                                             "patience", "decay_mask", "sweep"))
+def _run_epoch(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches, batch_size,
+               patience, decay_mask, sweep):
+    fn = functools.partial(_epoch, loss_fn=loss_fn, static=static, n_batches=n_batches,
+                           batch_size=batch_size, patience=patience, decay_mask=decay_mask)
+    if sweep:  # one program over the sweep axis of state and key; data is shared
+        fn = jax.vmap(fn, in_axes=(0, 0, None, None, None))
+    return fn(state, key, data, train_idx, val_idx)
+
+
+def _checkpoint_manager(directory: str):
+    import orbax.checkpoint as ocp
+
+    options = ocp.CheckpointManagerOptions(max_to_keep=2, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(os.path.abspath(directory), options=options)
+
+
+def _save(manager, state, history):
+    import orbax.checkpoint as ocp
+
+    step = int(np.max(np.asarray(state.epoch)))
+    if manager.latest_step() == step:
+        return
+    item = {"state": state, "train_loss": history[0], "val_loss": history[1]}
+    manager.save(step, args=ocp.args.StandardSave(item))
+    manager.wait_until_finished()
+
+
+def _restore(manager, state, epochs, sweep_shape):
+    import orbax.checkpoint as ocp
+
+    step = manager.latest_step()
+    if step is None:
+        return None
+    blank = np.full(sweep_shape + (epochs,), np.nan, np.float32)
+    target = {"state": state, "train_loss": blank, "val_loss": blank}
+    item = manager.restore(step, args=ocp.args.StandardRestore(target))
+    return item["state"], (np.asarray(item["train_loss"]), np.asarray(item["val_loss"]))
+
+
+def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
+        config: TrainConfig = TrainConfig(), static=None, decay_mask=None,
+        checkpoint_dir: Optional[str] = None, progress: Optional[str] = None,
+        on_epoch: Optional[Callable[[int, np.ndarray], None]] = None):
+    """Minibatch training with early stopping on a validation split.
+
+    Args:
+        loss_fn: ``(params, data, idx[b], static) -> scalar`` mean loss over the
+            examples ``idx`` of ``data``. A module-level function: it is a static
+            argument of the compiled epoch, so the epoch compiles once per
+            configuration and is reused across calls.
+        state: from :func:`init_state`, or stacked on a leading sweep axis (then
+            ``key`` must be a matching array of keys and every point trains in one
+            vmapped program).
+        data: pytree of arrays indexed by example on axis 0 (shared by sweep points).
+        key: PRNG key for the minibatch order (one per sweep point when vmapped).
+        train_idx, val_idx: int arrays of example indices (disjoint, non-empty).
+        config: epochs, batch size, patience, checkpoint interval.
+        static: hashable settings passed to ``loss_fn`` (network sizes...).
+        decay_mask: as in :func:`make_optimizer`; must be the one given to
+            :func:`init_state` (a module-level function).
+        checkpoint_dir: resume from / write orbax checkpoints in this folder.
+        progress: label of a tqdm progress bar over epochs (``None``: no bar).
+        on_epoch: called after every epoch with ``(epoch, val_loss)`` on the host.
+
+    Returns:
+        ``(state, history)``: the final ``TrainState`` (``best_params`` is the
+        result) and ``{"train_loss": [.., epochs], "val_loss": [.., epochs]}`` as
+        numpy arrays, NaN after the epoch where training stopped.
+    """
+    epochs = check_int("config.epochs", config.epochs, minimum=1)
+    check_int("config.patience", config.patience, minimum=1)
+    every = check_int("config.checkpoint_every", config.checkpoint_every, minimum=1)
+    train_idx = np.asarray(train_idx)
+    val_idx = np.asarray(val_idx)
+    for name, idx in (("train_idx", train_idx), ("val_idx", val_idx)):
+        if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError(f"{name} must be a non-empty 1-D integer array, got "
+                             f"{idx.dtype}{idx.shape}")
+    if np.intersect1d(train_idx, val_idx).size:
+        raise ValueError("train_idx and val_idx must be disjoint")
+    batch_size = min(check_int("config.batch_size", config.batch_size, minimum=1),
+                     train_idx.size)
+    sweep_shape = tuple(np.shape(state.best_val))
+    if len(sweep_shape) > 1:
+        raise ValueError(f"state must have at most one sweep axis, got {sweep_shape}")
+    if sweep_shape:
+        if tuple(np.shape(jax.random.key_data(key))[:-1]) != sweep_shape:
+            raise ValueError(f"key must hold one key per sweep point {sweep_shape}")
+    else:
+        check_key("key", key)
+    static_kw = dict(loss_fn=loss_fn, static=static, n_batches=max(1, train_idx.size // batch_size),
+                     batch_size=batch_size, patience=int(config.patience),
+                     decay_mask=decay_mask, sweep=bool(sweep_shape))
+    history = (np.full(sweep_shape + (epochs,), np.nan, np.float32),
+               np.full(sweep_shape + (epochs,), np.nan, np.float32))
+    manager = _checkpoint_manager(checkpoint_dir) if checkpoint_dir else None
+    if manager is not None:
+        restored = _restore(manager, state, epochs, sweep_shape)
+        if restored is not None:
+            state, history = restored
+    tr, va = jnp.asarray(train_idx), jnp.asarray(val_idx)
+    start = int(np.max(np.asarray(state.epoch)))
+    bar = None
+    if progress is not None:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=epochs, initial=start, desc=progress, unit="epoch", leave=False)
+    try:
+        for ep in range(start, epochs):
+            if bool(np.all(np.asarray(state.stopped))):
+                break
+            active = ~np.asarray(state.stopped)
+            state, tr_loss, val_loss = _run_epoch(state, key, data, tr, va, **static_kw)
+            val_np = np.asarray(val_loss)
+            if not np.all(np.isfinite(val_np[active])):
+                raise ValueError("training diverged (non-finite validation loss); lower the "
+                                 "learning rate")
+            history[0][..., ep] = np.where(active, np.asarray(tr_loss), np.nan)
+            history[1][..., ep] = np.where(active, val_np, np.nan)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(val=f"{float(np.nanmin(val_np)):.4g}")
+            if manager is not None and ((ep + 1) % every == 0 or ep + 1 == epochs):
+                _save(manager, state, history)
+            if on_epoch is not None:
+                on_epoch(ep, val_np)
+    finally:
+        if bar is not None:
+            bar.close()
+    if manager is not None:
+        _save(manager, state, history)
+        manager.close()
+    return state, {"train_loss": history[0], "val_loss": history[1]}
