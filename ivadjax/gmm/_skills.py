@@ -19,7 +19,13 @@ from ivadjax._types import Episodes, ExpertOutput
 from ivadjax.gmm._detector import (GMRDetector, _detect_modalities, _fuse_modalities,
                                    fit_gmr_detector)
 
-__all__ = ["SkillGMR", "fit_skill_gmr", "skill_gmr_detect", "skill_gmr_detect_modalities"]
+__all__ = ["SkillGMR", "fit_skill_gmr", "skill_gmr_detect", "skill_gmr_detect_modalities",
+           "skill_gmr_detect_all", "fuse_modalities"]
+
+#: Fuses per-modality outputs (fields ``[M, ...]``) as seed 002 does: anomaly if any
+#: modality says so; confidence the largest among the anomalous modalities, else the
+#: largest over all; ``score`` and ``eps`` of the modality furthest past its threshold.
+fuse_modalities = _fuse_modalities
 
 
 @flax.struct.dataclass
@@ -166,3 +172,18 @@ def skill_gmr_detect_modalities(model: SkillGMR, episodes: Episodes) -> dict:
     per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
     names = model.detectors.modality_names
     return {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)}
+
+
+def skill_gmr_detect_all(model: SkillGMR, episodes: Episodes):
+    """The fused output and the per-modality outputs from one scoring pass.
+
+    Returns:
+        ``(fused, {modality: ExpertOutput})``, fields ``[B, T]``; ``fused`` equals
+        :func:`skill_gmr_detect` and the dict :func:`skill_gmr_detect_modalities`.
+    """
+    x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
+    per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
+    fused = _fuse_modalities(per)
+    names = model.detectors.modality_names
+    return (ExpertOutput(*(x.reshape(b, t) for x in fused)),
+            {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)})

@@ -1,10 +1,42 @@
 """Experiment stages shared by the demo and every config under ``experiments/``.
 
-- the minibatch trainer (``fit``, ``init_state``, ``TrainConfig``): optax AdamW in one
+Each stage is a plain function over typed results, testable on tiny episodes:
+
+- splits (``_splits``): ``simulate_splits`` makes the named splits (demos,
+  calibration, stage/gate training, validation, test), each keyed by its name;
+  ``take_episodes``, ``without_kind``.
+- experts (``_experts``): the one ordered registry (``register_expert``,
+  ``expert_names``, ``ExpertSpec``); its order fixes the gate's inputs, the
+  winner-takes-all vote, the tables and the plots.
+- fusion (``_fuse``): ``fit_experts``, ``score_experts``, ``fit_fusion`` (the learned
+  gate), ``fuse`` (gate, winner-takes-all, single experts).
+- evaluation (``_evaluate``): ``evaluate`` with the causal filter, per anomaly kind;
+  ``tradeoff_curve`` (event delay against false alarms).
+- runs (``_runs``): ``save_run`` / ``load_run`` / ``score_run``; nothing is write-only.
+- the trainer (``_trainer``): ``fit``, ``init_state``, ``TrainConfig``: optax AdamW in one
   compiled ``lax.scan`` epoch, early stopping on validation, orbax checkpoints that
   resume an interrupted run, and a vmapped form for sweeps.
+- ``run_experiment`` (``_experiment``): all of it for one task, into a run folder.
 """
 
+from ivadjax.pipeline._evaluate import METRIC_NAMES, evaluate, tradeoff_curve
+from ivadjax.pipeline._experiment import DEFAULT_SIZES, run_experiment, select_gate
+from ivadjax.pipeline._experts import (DEFAULT_FEATURES, Context, ExpertScores, ExpertSpec,
+                                       expert_names, get_expert, register_expert)
+from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
+from ivadjax.pipeline._report import table_markdown
+from ivadjax.pipeline._runs import Run, load_expert_outputs, load_run, save_run, score_run
+from ivadjax.pipeline._splits import (SPLITS, simulate_splits, split_key, take_episodes,
+                                      without_kind)
 from ivadjax.pipeline._trainer import TrainConfig, TrainState, fit, init_state, make_optimizer
 
-__all__ = ["TrainConfig", "TrainState", "fit", "init_state", "make_optimizer"]
+__all__ = [
+    "SPLITS", "simulate_splits", "split_key", "take_episodes", "without_kind",
+    "Context", "ExpertScores", "ExpertSpec", "register_expert", "expert_names", "get_expert",
+    "DEFAULT_FEATURES",
+    "fit_experts", "score_experts", "fit_fusion", "fuse", "gate_inputs",
+    "METRIC_NAMES", "evaluate", "tradeoff_curve", "table_markdown",
+    "Run", "save_run", "load_run", "score_run", "load_expert_outputs",
+    "TrainConfig", "TrainState", "fit", "init_state", "make_optimizer",
+    "DEFAULT_SIZES", "run_experiment", "select_gate",
+]

@@ -1,0 +1,283 @@
+"""One experiment on one simulated task, composed of the pipeline's stages.
+
+``run_experiment`` simulates the named splits, fits the registered experts, trains
+the gate (choosing its hyperparameters on the validation split), evaluates every
+method on the test split after the causal filter, measures generalisation to an
+anomaly kind that no learned part saw, traces the delay / false-alarm trade-off,
+and saves the run folder (``ivadjax/pipeline/_runs.py``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from typing import Callable, Mapping, Optional, Sequence
+
+import jax
+import numpy as np
+
+from ivadjax._checks import check_int
+from ivadjax.pipeline import _evaluate as E
+from ivadjax.pipeline import _report as R
+from ivadjax.pipeline import _runs
+from ivadjax.pipeline._experts import Context, check_experts, get_expert, task_features
+from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
+from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes, without_kind
+
+__all__ = ["run_experiment", "DEFAULT_SIZES", "select_gate"]
+
+DEFAULT_SIZES = {"demos": 24, "calibration": 12, "stage_train": 1000, "gate_train": 2000,
+                 "validation": 200, "test": 400}
+
+
+class _Clock:
+    """Seconds per stage, printed at the end of a run."""
+
+    def __init__(self):
+        self.seconds: dict = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str, log) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - self._t
+        self._t = now
+        log(f"{stage}: {self.seconds[stage]:.1f} s")
+
+
+def _grid(candidates: Mapping[str, Sequence]) -> list:
+    keys = list(candidates)
+    return [dict(zip(keys, vals)) for vals in itertools.product(*(candidates[k] for k in keys))]
+
+
+def _criterion(m: Mapping) -> float:
+    """Validation criterion of a gate: mean of F1 and F1@50 (causal filter)."""
+    return 0.5 * (m["f1"] + m["f1_at_50"])
+
+
+def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
+                gate_params: Mapping, candidates: Mapping[str, Sequence],
+                train_gate: Optional[Callable] = None):
+    """Trains one gate per candidate setting and keeps the best on validation.
+
+    Args:
+        train_scores, train_ep: expert scores on the gate-training episodes.
+        val_scores, val_ep: the same on the validation split (never the test split).
+        key: PRNG key (the same for every candidate).
+        window: majority-filter window.
+        gate_params: fixed keyword arguments of ``train_gate``.
+        candidates: ``{parameter: [values]}``; every combination is tried.
+        train_gate: replacement for ``ivadjax.moe.train_gate``.
+
+    Returns:
+        ``(gate, history, selection)`` where ``selection`` lists each candidate's
+        validation metrics and names the chosen one.
+    """
+    tried = []
+    best = None
+    for cand in _grid(candidates) or [{}]:
+        gate, hist = fit_fusion(train_scores, train_ep, key=key, train_gate=train_gate,
+                                **{**dict(gate_params), **cand})
+        res = E.evaluate({"gate": fuse(val_scores, val_ep, gate)["preds"]["gate"]}, val_ep,
+                         window=window, offline_column=False)["gate"]
+        score = _criterion(res)
+        tried.append({"params": cand, "validation_f1": res["f1"],
+                      "validation_f1_at_50": res["f1_at_50"],
+                      "validation_event_delay": res["event_delay"], "criterion": score})
+        if best is None or score > best[0] + 1e-12:
+            best = (score, gate, hist, cand)
+    return best[1], best[2], {"chosen": best[3], "candidates": tried,
+                              "criterion": "mean of F1 and F1@50 on the validation split"}
+
+
+def _tradeoffs(scores, models, episodes, gate, context, window, scales):
+    """Trade-off curves on ``episodes``: the gate's probability threshold, one common
+    scale on every expert's threshold for winner-takes-all, and each expert alone."""
+    from ivadjax import moe
+
+    def rescaled(s):
+        return {n: (get_expert(n).rescale(models[n], scores[n], episodes, context, s)
+                    if get_expert(n).rescale is not None else scores[n].output)
+                for n in scores}
+
+    curves = {}
+    if gate is not None:
+        prob = np.asarray(fuse(scores, episodes, gate)["gate"].prob)
+        probs = np.clip(0.5 * np.asarray(scales), 1e-3, 0.999)
+        curves["gate"] = E.tradeoff_curve(lambda p: prob > p, probs, episodes, window=window)
+    curves["wta"] = E.tradeoff_curve(
+        lambda s: np.asarray(moe.winner_takes_all(list(rescaled(s).values()))[0]), scales,
+        episodes, window=window)
+    for n in scores:
+        if get_expert(n).rescale is not None:
+            curves[n] = E.tradeoff_curve(lambda s, n=n: np.asarray(rescaled(s)[n].pred), scales,
+                                         episodes, window=window)
+    return curves
+
+
+def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
+                   sizes: Optional[Mapping[str, int]] = None,
+                   experts: Sequence[str] = ("gmr", "visual_knn", "stage_classifier"),
+                   features: Optional[Mapping] = None,
+                   expert_params: Optional[Mapping[str, Mapping]] = None,
+                   gate_params: Optional[Mapping] = None,
+                   gate_candidates: Optional[Mapping[str, Sequence]] = None,
+                   window: int = 8, holdout: Optional[str] = "first",
+                   backbone: str = "mobilenet_v2", backbone_weights: str = "imagenet",
+                   backbone_input_size: int = 224, backend: str = "auto",
+                   task_overrides: Optional[Mapping] = None,
+                   tradeoff_scales: Sequence[float] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25,
+                                                       1.5, 1.75, 2.0),
+                   overwrite: bool = False, fit_fns: Optional[Mapping[str, Callable]] = None,
+                   train_gate: Optional[Callable] = None, log: Callable = print) -> dict:
+    """Runs one experiment and writes its run folder.
+
+    Args:
+        out_dir: the run folder (must not exist or be empty unless ``overwrite``).
+        task: a registered ``ivadjax.sim`` task.
+        seed: seed of everything (splits by name, fits, training).
+        sizes: episodes per split (``DEFAULT_SIZES`` for those not given).
+        experts: registered experts to use (their order is the registry's).
+        features: GMR features (default per task: ``DEFAULT_FEATURES``).
+        expert_params: per expert, keyword arguments of its ``fit``.
+        gate_params: keyword arguments of ``ivadjax.moe.train_gate``.
+        gate_candidates: ``{train_gate parameter: [values]}`` chosen on the
+            validation split (e.g. ``{"early_weight": [1.0, 3.0, 10.0]}``).
+        window: majority-filter window in frames (causal for every headline metric).
+        holdout: the anomaly kind left out of every learned part for the
+            generalisation result (``"first"``: the task's first kind; ``None``: skip).
+        backbone, backbone_weights, backbone_input_size: the visual features.
+        backend: simulation backend.
+        task_overrides: keyword arguments of ``ivadjax.sim.make_task``.
+        tradeoff_scales: the threshold scales of the trade-off curves.
+        overwrite: replace an existing run folder.
+        fit_fns, train_gate: replacements of the experts' ``fit`` and of ``train_gate``
+            (the command line passes the gin-configured ones).
+        log: where progress lines go.
+
+    Returns:
+        The metrics written to ``metrics.json``.
+    """
+    from ivadjax import models, sim
+
+    experts = check_experts(experts)
+    if task not in sim.task_names():
+        raise ValueError(f"task must be one of {list(sim.task_names())}, got {task!r}")
+    seed = check_int("seed", seed)
+    window = check_int("window", window, minimum=1)
+    sizes = {**DEFAULT_SIZES, **dict(sizes or {})}
+    unknown = sorted(set(sizes) - set(SPLITS))
+    if unknown:
+        raise ValueError(f"sizes names unknown split(s) {unknown}; splits are {list(SPLITS)}")
+    t = sim.make_task(task, **dict(task_overrides or {}))
+    kinds = t.anomaly_names[1:]
+    held = kinds[0] if holdout == "first" else holdout
+    if held is not None and held not in kinds:
+        raise ValueError(f"holdout must be one of {list(kinds)}, 'first' or None, got {holdout!r}")
+    needs_frames = any(get_expert(n).needs_frames for n in experts)
+    tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
+    clock = _Clock()
+    key = jax.random.key(seed)
+    tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
+
+    splits = simulate_splits(t, key, sizes, backend=backend, render=needs_frames)
+    clock.lap("simulation", tag)
+    bb = None
+    if any(n == "visual_knn" for n in experts):
+        bb = models.get_backbone(backbone, weights=backbone_weights,
+                                 input_size=backbone_input_size)
+    ctx = Context(task=task, features=task_features(task, features), backbone=bb)
+    fitted = fit_experts(splits, experts, key=split_key(key, "experts"), context=ctx,
+                         params=expert_params, fit_fns=fit_fns)
+    clock.lap("expert fits", tag)
+    scores = {s: score_experts(fitted, splits[s], ctx) for s in ("gate_train", "validation", "test")}
+    clock.lap("expert scoring", tag)
+    gate, hist, selection = select_gate(
+        scores["gate_train"], splits["gate_train"], scores["validation"], splits["validation"],
+        key=split_key(key, "gate"), window=window, gate_params=dict(gate_params or {}),
+        candidates=dict(gate_candidates or {}), train_gate=train_gate)
+    clock.lap("gate training", tag)
+
+    test = splits["test"]
+    fused = fuse(scores["test"], test, gate)
+    metrics = E.evaluate(fused["preds"], test, window=window)
+    metrics["gate"]["selection"] = selection
+    metrics["gate"]["train_history"] = {
+        "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}
+    curves = _tradeoffs(scores["test"], fitted, test, gate, ctx, window, tradeoff_scales)
+    metrics["tradeoff"] = curves
+    metrics["tradeoff_gate_below_wta"] = E.curve_below(curves["gate"], curves["wta"])
+    clock.lap("evaluation", tag)
+
+    if held is not None:
+        metrics["generalisation"] = _generalisation(
+            splits, scores, fitted, experts, held, ctx, key, window, expert_params, fit_fns,
+            gate_params, selection["chosen"], train_gate)
+        clock.lap("generalisation", tag)
+
+    os.makedirs(os.path.join(tmp, "plots"), exist_ok=True)
+    os.makedirs(os.path.join(tmp, "expert_outputs"), exist_ok=True)
+    for s in ("gate_train", "test"):
+        _runs.save_expert_outputs(os.path.join(tmp, "expert_outputs", f"{s}.npz"), scores[s],
+                                  splits[s])
+    _plots(tmp, test, fused, gate_inputs(scores["test"]))
+    R.plot_tradeoff(os.path.join(tmp, "plots", "tradeoff.png"), curves, title=task)
+    names = gate_inputs(scores["test"])
+    _runs.save_run(tmp, task=task, experts=fitted, gate=gate, context=ctx,
+                   backbone=None if bb is None else {"name": backbone, "weights": backbone_weights,
+                                                      "input_size": backbone_input_size},
+                   window=window, gate_inputs=names,
+                   extra={"seed": seed, "sizes": sizes, "holdout": held,
+                          "gate_selection": selection["chosen"]})
+    clock.lap("writing", tag)
+    metrics["profile_seconds"] = dict(clock.seconds)
+    table = R.table_markdown({task: {m: metrics[m] for m in fused["preds"]}})
+    _runs.write_json(os.path.join(tmp, "metrics.json"), metrics)
+    with open(os.path.join(tmp, "table.md"), "w") as f:
+        f.write(table)
+    _runs.finish_run_dir(tmp, out_dir)
+    log(table)
+    log("seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in clock.seconds.items()))
+    return metrics
+
+
+def _plots(folder, test, fused, names):
+    from ivadjax import moe
+
+    shown = dict(fused["outputs"])
+    g = fused["gate"]
+    if g is not None:
+        shown["gate"] = moe.ExpertOutput(score=g.prob, eps=g.prob / 0.5,
+                                         pred=fused["preds"]["gate"], conf=g.prob)
+    anomaly = np.asarray(test.anomaly)
+    for a, kind in enumerate(test.anomaly_names):
+        idx = np.flatnonzero(anomaly == a)
+        if idx.size:
+            R.plot_timeline(os.path.join(folder, "plots", f"{kind}.png"), test, int(idx[0]),
+                            shown, g, names)
+
+
+def _generalisation(splits, scores, fitted, experts, held, ctx, key, window, expert_params,
+                    fit_fns, gate_params, chosen, train_gate):
+    """Every learned part refitted without the held-out kind; tested on that kind
+    plus the normal test episodes. Experts fitted on normal data only are reused."""
+    learned = [n for n in experts
+               if any(s not in ("demos", "calibration") for s in get_expert(n).splits)]
+    sub = {s: without_kind(ep, held) if s not in ("demos", "calibration", "test") else ep
+           for s, ep in splits.items()}
+    refit = dict(fitted)
+    if learned:
+        refit.update(fit_experts(sub, learned, key=split_key(key, "experts_holdout"),
+                                 context=ctx, params=expert_params, fit_fns=fit_fns))
+    tr = score_experts(refit, sub["gate_train"], ctx)
+    gate_h, _ = fit_fusion(tr, sub["gate_train"], key=split_key(key, "gate_holdout"),
+                           train_gate=train_gate, **{**dict(gate_params or {}), **chosen})
+    test = splits["test"]
+    h = test.anomaly_names.index(held)
+    sel = np.isin(np.asarray(test.anomaly), [0, h])
+    test_sel = take_episodes(test, sel)
+    unseen = fuse(score_experts(refit, test_sel, ctx), test_sel, gate_h)["preds"]
+    seen = {m: p[sel] for m, p in fuse(scores["test"], test, None)["preds"].items()}
+    res = E.evaluate({"gate_without_kind": unseen["gate"], "wta_without_kind": unseen["wta"],
+                      "wta": seen["wta"]}, test_sel, window=window, offline_column=False)
+    return {"held_out": held, "test_episodes": int(sel.sum()), "refitted": learned, **res}

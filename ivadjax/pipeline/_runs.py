@@ -1,0 +1,229 @@
+"""Run folders: everything fitted in an experiment, saved so that it loads back.
+
+A run folder holds::
+
+    run.json               manifest: format version, task, expert order, gate inputs,
+                           GMR features, backbone, filter window, results summary
+    models/EXPERT.npz      each fitted expert (``ivadjax/pipeline/_serialize.py``)
+    models/gate.npz        the learned gate
+    expert_outputs/S.npz   every expert's per-frame outputs on split S, with labels
+    metrics.json, table.md, plots/, operative_config.gin, log.txt (written by the
+                           experiment and the command line)
+
+:func:`load_run` rebuilds the fitted parts; :func:`score_run` scores new episodes
+with them exactly as the experiment scored its test split. A run folder is written
+under a temporary name and renamed when complete; an existing folder is never
+replaced unless ``overwrite=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from typing import Any, Mapping, NamedTuple, Optional
+
+import numpy as np
+
+from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
+
+__all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "prepare_run_dir",
+           "finish_run_dir", "save_expert_outputs", "load_expert_outputs"]
+
+RUN_FORMAT = 1
+
+
+class Run(NamedTuple):
+    """A loaded run.
+
+    Attributes:
+        path: the run folder.
+        manifest: the contents of ``run.json``.
+        experts: ``{name: fitted model}`` in registry order.
+        gate: the learned ``ivadjax.moe.Gate`` (or ``None``).
+        context: the ``Context`` the experts were fitted with (backbone rebuilt).
+    """
+
+    path: str
+    manifest: Mapping[str, Any]
+    experts: Mapping[str, Any]
+    gate: Any
+    context: Any
+
+
+def _json_safe(obj):
+    import math
+
+    if isinstance(obj, Mapping):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return None if not math.isfinite(float(obj)) else float(obj)
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    return obj
+
+
+def write_json(path: str, obj) -> None:
+    """Writes ``obj`` as JSON (NaN/inf as null), atomically."""
+    atomic_write_bytes(path, json.dumps(_json_safe(obj), indent=2).encode())
+
+
+def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
+    """A fresh temporary folder beside ``out_dir`` to write a run into.
+
+    Raises:
+        ValueError: ``out_dir`` exists and is not empty, and ``overwrite`` is False.
+    """
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir) and os.listdir(out_dir) and not overwrite:
+        raise ValueError(f"out_dir {out_dir!r} exists and is not empty; choose another folder "
+                         "or pass overwrite (--overwrite) to replace it")
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    return tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(out_dir)}.tmp-")
+
+
+def finish_run_dir(tmp: str, out_dir: str) -> str:
+    """Moves a completed temporary run folder to ``out_dir`` (replacing an old one)."""
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir):
+        old = tempfile.mkdtemp(dir=os.path.dirname(out_dir), prefix=".old-")
+        os.rename(out_dir, os.path.join(old, "run"))
+        os.rename(tmp, out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, out_dir)
+    return out_dir
+
+
+def save_run(run_dir: str, *, task: str, experts: Mapping[str, Any], gate, context,
+             backbone: Optional[Mapping[str, Any]], window: int, gate_inputs,
+             extra: Optional[Mapping[str, Any]] = None) -> None:
+    """Writes the fitted parts and the manifest into ``run_dir`` (an existing folder).
+
+    Args:
+        run_dir: the folder (from :func:`prepare_run_dir`).
+        task: the task's name.
+        experts: ``{name: fitted model}`` in registry order.
+        gate: the learned gate (or ``None``).
+        context: the experts' ``Context`` (its features are saved; the backbone is
+            saved by name in ``backbone``).
+        backbone: ``{"name", "weights", "input_size"}`` or ``None``.
+        window: the majority-filter window of the decisions.
+        gate_inputs: names of the gate's inputs, in order.
+        extra: more manifest entries (results summary, selected hyperparameters).
+    """
+    from ivadjax import __version__
+
+    os.makedirs(os.path.join(run_dir, "models"), exist_ok=True)
+    for name, model in experts.items():
+        save_tree(os.path.join(run_dir, "models", f"{name}.npz"), model)
+    if gate is not None:
+        save_tree(os.path.join(run_dir, "models", "gate.npz"), gate)
+    manifest = {
+        "format": RUN_FORMAT, "ivadjax_version": __version__, "task": task,
+        "experts": list(experts), "gate_inputs": list(gate_inputs),
+        "features": {"inputs": list(context.features["inputs"]),
+                     "modalities": {k: list(v) for k, v in context.features["modalities"].items()}},
+        "backbone": dict(backbone) if backbone else None, "window": int(window),
+        "has_gate": gate is not None, **dict(extra or {}),
+    }
+    write_json(os.path.join(run_dir, "run.json"), manifest)
+
+
+def load_run(run_dir: str, *, backbone=None) -> Run:
+    """Loads a run folder written by an experiment.
+
+    Args:
+        run_dir: the folder.
+        backbone: an already built backbone to reuse (default: built from the
+            manifest, with the weights named there).
+
+    Raises:
+        ValueError: not a run folder, a newer format, or a missing part.
+    """
+    from ivadjax.pipeline._experts import Context
+
+    path = os.path.join(run_dir, "run.json")
+    if not os.path.isfile(path):
+        raise ValueError(f"{run_dir!r} is not a run folder (no run.json)")
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path!r} is not valid JSON: {err}") from None
+    fmt = manifest.get("format")
+    if not isinstance(fmt, int) or fmt > RUN_FORMAT:
+        raise ValueError(f"{path!r} has run format {fmt!r}; this ivadjax reads up to "
+                         f"{RUN_FORMAT}")
+    experts = {}
+    for name in manifest["experts"]:
+        p = os.path.join(run_dir, "models", f"{name}.npz")
+        if not os.path.isfile(p):
+            raise ValueError(f"run {run_dir!r} lacks the fitted expert {name!r} ({p})")
+        experts[name] = load_tree(p)
+    gate = load_tree(os.path.join(run_dir, "models", "gate.npz")) if manifest["has_gate"] else None
+    bb = manifest.get("backbone")
+    if backbone is None and bb:
+        from ivadjax import models
+
+        backbone = models.get_backbone(bb["name"], weights=bb["weights"],
+                                       input_size=bb["input_size"])
+    features = {"inputs": tuple(manifest["features"]["inputs"]),
+                "modalities": {k: tuple(v) for k, v in manifest["features"]["modalities"].items()}}
+    ctx = Context(task=manifest["task"], features=features, backbone=backbone)
+    return Run(path=run_dir, manifest=manifest, experts=experts, gate=gate, context=ctx)
+
+
+def score_run(run: Run, episodes) -> dict:
+    """Scores ``episodes`` with a loaded run.
+
+    Returns:
+        ``{"outputs": {expert: ExpertOutput}, "parts": {gate input: ExpertOutput},
+        "gate": GateOutput or None, "preds": {method: [B, T] raw decisions}}`` with
+        methods ``gate`` (if the run has one), ``wta`` and each expert.
+    """
+    from ivadjax.pipeline._fuse import fuse, score_experts
+
+    scores = score_experts(run.experts, episodes, run.context)
+    return fuse(scores, episodes, run.gate, tuple(run.manifest["gate_inputs"]))
+
+
+def save_expert_outputs(path: str, scores: Mapping[str, Any], episodes) -> None:
+    """Every expert's per-frame outputs on ``episodes`` with their labels, as one npz.
+
+    Keys: ``EXPERT.FIELD`` for the experts' own outputs, ``part.NAME.FIELD`` for the
+    gate inputs, and ``label``, ``phase``, ``skill``, ``anomaly``, ``dt``, plus the
+    names (``expert_names``, ``part_names``, ``anomaly_names``, ``skill_names``).
+    """
+    import io
+
+    arrays = {"expert_names": np.asarray(list(scores)),
+              "anomaly_names": np.asarray(episodes.anomaly_names),
+              "skill_names": np.asarray(episodes.skill_names)}
+    parts = []
+    for name, s in scores.items():
+        for field in ("score", "eps", "pred", "conf"):
+            arrays[f"{name}.{field}"] = np.asarray(getattr(s.output, field))
+        for p, o in s.parts.items():
+            parts.append(p)
+            for field in ("score", "eps", "pred", "conf"):
+                arrays[f"part.{p}.{field}"] = np.asarray(getattr(o, field))
+    arrays["part_names"] = np.asarray(parts)
+    for field in ("label", "phase", "skill", "anomaly"):
+        arrays[field] = np.asarray(getattr(episodes, field))
+    arrays["dt"] = np.asarray(float(episodes.dt))
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_expert_outputs(path: str) -> dict:
+    """Reads what :func:`save_expert_outputs` wrote (``allow_pickle=False``)."""
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}

@@ -1,0 +1,213 @@
+"""The pipeline's stages on tiny episodes, and one tiny experiment end to end with its
+run folder loaded back."""
+
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from ivadjax import pipeline as P
+from ivadjax import sim
+from ivadjax._types import Episodes, ExpertOutput
+
+SIZES = dict(demos=6, calibration=2, stage_train=0, gate_train=16, validation=8, test=12)
+
+
+def _synthetic(seed, b=8, t=40, anomalous=0.5):
+    """Two skills; force follows pose differently in each; pushes in some episodes."""
+    rng = np.random.default_rng(seed)
+    pose = np.tile(np.linspace(0, 1, t), (b, 1)) + rng.normal(size=(b, t)) * 0.01
+    skill = np.tile((np.arange(t) >= t // 2).astype(np.int32), (b, 1))
+    force = np.where(skill == 0, 2.0 * pose, 10.0 - 5.0 * pose) + rng.normal(size=(b, t)) * 0.05
+    label = np.zeros((b, t), bool)
+    anomaly = (rng.random(b) < anomalous).astype(np.int32)
+    for i in np.flatnonzero(anomaly):
+        on = rng.integers(5, t - 10)
+        force[i, on:on + 8] += 2.0
+        label[i, on:on + 8] = True
+    phase = np.tile(np.r_[np.linspace(0, 1, t // 2), np.linspace(0, 1, t - t // 2)], (b, 1))
+    return Episodes(features=np.stack([pose, force], -1).astype(np.float32),
+                    phase=phase.astype(np.float32), skill=skill, label=label, anomaly=anomaly,
+                    feature_names=("pose", "force"), skill_names=("a", "b"),
+                    anomaly_names=("none", "push"), dt=0.1)
+
+
+CTX = P.Context(task="synthetic", features={"inputs": ("pose",),
+                                            "modalities": {"force": ("force",)}})
+
+
+@pytest.fixture(scope="module")
+def synthetic_fit():
+    splits = {"demos": _synthetic(0, anomalous=0.0), "gate_train": _synthetic(1, b=24),
+              "validation": _synthetic(2), "test": _synthetic(3, b=12)}
+    fitted = P.fit_experts(splits, ["gmr"], key=jax.random.key(0), context=CTX,
+                           params={"gmr": {"num_components": 2}})
+    scores = {s: P.score_experts(fitted, splits[s], CTX) for s in ("gate_train", "test")}
+    gate, _ = P.fit_fusion(scores["gate_train"], splits["gate_train"], key=jax.random.key(1),
+                           epochs=30)
+    return splits, fitted, scores, gate
+
+
+def test_split_keys_depend_on_the_name_only():
+    k = jax.random.key(0)
+    a = P.split_key(k, "test")
+    assert np.array_equal(jax.random.key_data(a), jax.random.key_data(P.split_key(k, "test")))
+    assert not np.array_equal(jax.random.key_data(a),
+                              jax.random.key_data(P.split_key(k, "validation")))
+    task = sim.make_task("box_grasp")
+    one = P.simulate_splits(task, k, {"test": 2}, render=False, progress=False)
+    two = P.simulate_splits(task, k, {"demos": 3, "test": 2}, render=False, progress=False)
+    np.testing.assert_array_equal(np.asarray(one["test"].features),
+                                  np.asarray(two["test"].features))
+    assert np.all(np.asarray(two["demos"].anomaly) == 0)  # normal-only split
+
+
+def test_take_and_without_kind():
+    ep = _synthetic(0)
+    sub = P.without_kind(ep, "push")
+    assert np.all(np.asarray(sub.anomaly) == 0)
+    assert sub.num_episodes == int(np.sum(np.asarray(ep.anomaly) == 0))
+    np.testing.assert_array_equal(P.take_episodes(ep, [2, 0]).features,
+                                  np.asarray(ep.features)[[2, 0]])
+    with pytest.raises(ValueError, match="kind must be one of"):
+        P.without_kind(ep, "spill")
+
+
+def test_expert_registry_order_and_errors():
+    assert P.expert_names()[:3] == ("gmr", "visual_knn", "stage_classifier")
+    from ivadjax.pipeline._experts import check_experts
+    assert check_experts(["stage_classifier", "gmr"]) == ("gmr", "stage_classifier")
+    with pytest.raises(ValueError, match="expert must be one of"):
+        check_experts(["gmr", "lidar"])
+    with pytest.raises(ValueError, match="registered already"):
+        P.register_expert(P.get_expert("gmr"))
+
+
+def test_user_expert_joins_the_gate_and_the_tables(synthetic_fit):
+    splits, fitted, scores, _ = synthetic_fit
+
+    def fit(splits, *, key, context, level=3.0):
+        return level
+
+    def score(level, episodes, *, context):
+        f = np.asarray(episodes.features)[..., 1]
+        eps = np.abs(f - np.median(f)) / level
+        out = ExpertOutput(score=eps, eps=eps, pred=eps > 1, conf=np.full_like(eps, 0.6))
+        return P.ExpertScores(output=out, parts={"force_level": out})
+
+    P.register_expert(P.ExpertSpec("force_level", fit, score, splits=("demos",)))
+    try:
+        models = P.fit_experts(splits, ["force_level", "gmr"], key=jax.random.key(0),
+                               context=CTX, params={"gmr": {"num_components": 2}})
+        assert list(models) == ["gmr", "force_level"]
+        s = P.score_experts(models, splits["test"], CTX)
+        assert P.gate_inputs(s) == ("gmr_force", "force_level")
+        res = P.fuse(s, splits["test"])
+        assert list(res["preds"]) == ["wta", "gmr", "force_level"]
+    finally:
+        from ivadjax.pipeline import _experts
+        _experts._REGISTRY.pop("force_level")
+
+
+def test_fuse_gives_wta_and_single_experts(synthetic_fit):
+    from ivadjax import moe
+
+    splits, fitted, scores, gate = synthetic_fit
+    res = P.fuse(scores["test"], splits["test"], gate)
+    assert list(res["preds"]) == ["gate", "wta", "gmr"]
+    # with one expert, winner-takes-all is that expert
+    np.testing.assert_array_equal(res["preds"]["wta"], res["preds"]["gmr"])
+    from ivadjax.pipeline._fuse import gate_features
+
+    direct = moe.gate_predict(gate, gate_features(scores["test"], gate.expert_names),
+                              splits["test"].phase, splits["test"].skill)
+    np.testing.assert_array_equal(res["preds"]["gate"], np.asarray(direct.pred))
+
+
+def test_evaluate_uses_the_causal_filter(synthetic_fit):
+    from ivadjax import eval as ev
+
+    splits, _, scores, gate = synthetic_fit
+    test = splits["test"]
+    preds = P.fuse(scores["test"], test, gate)["preds"]
+    res = P.evaluate(preds, test, window=4)
+    causal = np.asarray(ev.majority_filter(preds["gmr"], 4, causal=True))
+    ref = ev.frame_metrics(causal, test.label, dt=float(test.dt))
+    assert res["gmr"]["f1"] == ref["f1"] and res["gmr"]["event_delay"] == ref["event_delay"]
+    offline = ev.frame_metrics(np.asarray(ev.majority_filter(preds["gmr"], 4, causal=False)),
+                               test.label, dt=float(test.dt))
+    assert res["gmr"]["offline"]["f1"] == offline["f1"]
+    assert set(res["gmr"]["per_anomaly"]) == {"none", "push"}
+
+
+def test_tradeoff_curve_moves_with_the_threshold(synthetic_fit):
+    splits, _, scores, _ = synthetic_fit
+    eps = np.asarray(scores["test"]["gmr"].output.eps)
+    curve = P.tradeoff_curve(lambda s: eps > s, [0.5, 1.0, 4.0], splits["test"], window=1)
+    fa = curve["false_alarms_per_normal"]
+    assert fa[0] >= fa[1] >= fa[2]
+    assert curve["recall"][0] >= curve["recall"][2]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("runs") / "box")
+    metrics = P.run_experiment(out, task="box_grasp", sizes=SIZES, experts=("gmr",),
+                               expert_params={"gmr": {"num_components": 2}},
+                               gate_params={"epochs": 4},
+                               gate_candidates={"early_weight": [1.0, 3.0]}, log=lambda m: None)
+    return out, metrics
+
+
+def test_experiment_writes_a_complete_run(tiny_run):
+    out, metrics = tiny_run
+    for f in ("run.json", "metrics.json", "table.md", "models/gmr.npz", "models/gate.npz",
+              "expert_outputs/test.npz", "plots/tradeoff.png"):
+        assert os.path.isfile(os.path.join(out, f)), f
+    with open(os.path.join(out, "metrics.json")) as f:
+        saved = json.load(f)
+    assert saved["gate"]["f1"] == pytest.approx(metrics["gate"]["f1"])
+    sel = saved["gate"]["selection"]
+    assert len(sel["candidates"]) == 2 and sel["chosen"]["early_weight"] in (1.0, 3.0)
+    assert saved["generalisation"]["held_out"] == "missed_box"
+    assert set(saved["profile_seconds"]) >= {"simulation", "gate training", "evaluation"}
+
+
+def test_run_folder_is_not_overwritten(tiny_run):
+    out, _ = tiny_run
+    with pytest.raises(ValueError, match="exists and is not empty"):
+        P.run_experiment(out, task="box_grasp", sizes=SIZES, experts=("gmr",))
+
+
+def test_loaded_run_scores_new_episodes_identically(tiny_run):
+    out, metrics = tiny_run
+    run = P.load_run(out)
+    assert list(run.experts) == ["gmr"] and run.gate is not None
+    # the test split again, from its name: the same episodes
+    task = sim.make_task("box_grasp")
+    test = P.simulate_splits(task, jax.random.key(0), {"test": SIZES["test"]}, render=False,
+                             progress=False)["test"]
+    res = P.score_run(run, test)
+    saved = P.load_expert_outputs(os.path.join(out, "expert_outputs", "test.npz"))
+    np.testing.assert_array_equal(np.asarray(res["parts"]["gmr_force"].eps),
+                                  saved["part.gmr_force.eps"])
+    again = P.evaluate(res["preds"], test, window=run.manifest["window"])
+    for m in ("gate", "wta", "gmr"):
+        assert again[m]["f1"] == metrics[m]["f1"]
+        assert again[m]["f1_at_50"] == metrics[m]["f1_at_50"]
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(task="boxgrasp"), "task must be one of"),
+    (dict(sizes={"train": 3}), "unknown split"),
+    (dict(holdout="spill"), "holdout must be one of"),
+    (dict(experts=("gmr", "lidar")), "expert must be one of"),
+    (dict(seed=1.5), "seed must be an integer"),
+])
+def test_experiment_bad_arguments(tmp_path, kw, match):
+    args = dict(task="box_grasp", sizes=SIZES, experts=("gmr",))
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        P.run_experiment(str(tmp_path / "x"), **args)
