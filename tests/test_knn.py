@@ -367,3 +367,53 @@ def test_knn_benchmark_shape_matches_faiss():
     sims, idx = K.knn(jnp.asarray(q), jnp.asarray(x), 10)
     np.testing.assert_allclose(np.asarray(sims), d_ref, atol=1e-5)
     assert np.mean(np.asarray(idx) == i_ref) > 0.999
+
+
+# ----------------------------------------------------------------------------- argument checks
+
+_Q = np.random.default_rng(1).standard_normal((3, 8)).astype(np.float32)
+_X = np.random.default_rng(2).standard_normal((6, 8)).astype(np.float32)
+_BP = np.random.default_rng(3).standard_normal((4, 4, 8)).astype(np.float32)  # 4 images, 2x2 grid
+_BG = np.random.default_rng(4).standard_normal((4, 5)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def tiny_bank():
+    return K.build_bank(_BP, _BG)
+
+
+@pytest.mark.parametrize("argname,call", [
+    ("queries", lambda b: K.knn(_Q.astype(np.int32), _X, 1)),
+    ("keys", lambda b: K.knn(_Q, _X[0], 1)),
+    ("k", lambda b: K.knn(_Q, _X, 1.5)),
+    ("k", lambda b: K.knn(_Q, _X, True)),
+    ("chunk_size", lambda b: K.knn(_Q, _X, 1, chunk_size=0)),
+    ("query_chunk", lambda b: K.knn(_Q, _X, 1, query_chunk=2.0)),
+    ("patches", lambda b: K.build_bank(_BP.astype(np.int32), _BG)),
+    ("global_features", lambda b: K.build_bank(_BP, _BG[0])),
+    ("coreset_ratio", lambda b: K.build_bank(_BP, _BG, coreset_ratio=1.5, key=jax.random.key(0))),
+    ("key", lambda b: K.build_bank(_BP, _BG, coreset_ratio=0.5, key=3)),
+    ("projection_dim", lambda b: K.build_bank(_BP, _BG, projection_dim=0)),
+    ("features", lambda b: K.greedy_coreset(jnp.asarray(_X[0]), 2, key=jax.random.key(0))),
+    ("num_select", lambda b: K.greedy_coreset(jnp.asarray(_X), 2.0, key=jax.random.key(0))),
+    ("key", lambda b: K.greedy_coreset(jnp.asarray(_X), 2, key=None)),
+    ("dim_in", lambda b: K.random_projection(jax.random.key(0), 0, 4)),
+    ("k", lambda b: K.score(b, _BP, _BG, k=2.5, top_images=2, grid=(2, 2))),
+    ("top_images", lambda b: K.score(b, _BP, _BG, k=1, top_images=True, grid=(2, 2))),
+    ("refine", lambda b: K.score(b, _BP, _BG, k=1, top_images=2, refine=-1, grid=(2, 2))),
+    ("batch_size", lambda b: K.score(b, _BP, _BG, k=1, top_images=2, batch_size=0, grid=(2, 2))),
+    ("mode", lambda b: K.score(b, _BP, _BG, k=1, top_images=2, mode="hnsw", grid=(2, 2))),
+    ("patches", lambda b: K.score(b, _BP.astype(np.int32), _BG, k=1, top_images=2, grid=(2, 2))),
+    ("global_features", lambda b: K.score(b, _BP, _BG[:, None], k=1, top_images=2, grid=(2, 2))),
+])
+def test_bad_arguments_name_the_argument(tiny_bank, argname, call):
+    with pytest.raises(ValueError, match=rf"^{argname}(?!\w)"):
+        call(tiny_bank)
+
+
+def test_numpy_integers_are_accepted():
+    s, i = K.knn(_Q, _X, np.int64(2), chunk_size=np.int32(4))
+    ref_s, _ = _search.knn_numpy(_Q, _X, 2)
+    np.testing.assert_allclose(np.asarray(s), ref_s, atol=2e-5)
+    sel = K.greedy_coreset(jnp.asarray(_X), np.int64(3), key=jax.random.key(0))
+    assert sel.shape == (3,) and len(set(np.asarray(sel).tolist())) == 3

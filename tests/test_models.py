@@ -11,13 +11,12 @@ from ivadjax.models import (
     backbone_names,
     bundled_weights_path,
     get_backbone,
-    save_safetensors,
-    save_torch_zip,
 )
+from _torch_writers import save_safetensors, save_torch_zip
 from ivadjax.models._dinov2 import bicubic_matrix
 from ivadjax.models._features import make_projections, multi_stage_patches, token_global
 from ivadjax.models._layers import conv2d, flatten_names, flax_to_torch
-from ivadjax.models._registry import random_params
+from ivadjax.models._weights import random_params
 
 NAMES = ("mobilenet_v2", "efficientnet_lite0", "resnet18", "wide_resnet50_2", "dinov2_vits14")
 # Small inputs keep the suite fast on a CPU; the full 224 size is exercised by the
@@ -86,7 +85,7 @@ def test_seed_feature_layout_at_224(random_backbones):
 
 
 def test_extract_traces_once_per_shape(random_backbones):
-    from ivadjax.models._registry import _extract_fn
+    from ivadjax.models._backbone import _extract_fn
 
     bb = random_backbones("mobilenet_v2")
     fn = _extract_fn(bb.name, bb.input_size, bb.module_kwargs)
@@ -373,7 +372,7 @@ def test_wide_resnet50_2_full_size():
 def test_stage_classifier_shapes_grad_and_errors():
     import optax
 
-    from ivadjax.models import STAGES, stage_classifier_apply, stage_classifier_init, stage_preprocess
+    from ivadjax.moe import STAGES, stage_classifier_apply, stage_classifier_init, stage_preprocess
 
     model = stage_classifier_init(jax.random.PRNGKey(0), num_skills=4, widths=(8, 16, 16))
     frames = stage_preprocess(_images(b=6, h=48, w=80), size=32)
@@ -415,3 +414,30 @@ def test_stage_classifier_shapes_grad_and_errors():
         stage_classifier_apply(model, frames, skill + 1)
     with pytest.raises(ValueError, match="frames_uint8 must be uint8"):
         stage_preprocess(np.zeros((2, 8, 8, 3), np.float32))
+
+
+# ----------------------------------------------------------------------------- argument checks
+
+
+@pytest.mark.parametrize("argname,kwargs", [
+    ("name", dict(name=3)),
+    ("input_size", dict(name="resnet18", input_size=True)),
+    ("input_size", dict(name="resnet18", input_size=64.0)),
+    ("key", dict(name="resnet18", input_size=64, key=3)),
+    ("projection_seed", dict(name="resnet18", input_size=64, projection_seed=-1)),
+    ("projection_seed", dict(name="resnet18", input_size=64, projection_seed=1.5)),
+    ("weights", dict(name="resnet18", weights=3)),
+])
+def test_get_backbone_bad_arguments_name_the_argument(argname, kwargs):
+    name = kwargs.pop("name")
+    with pytest.raises(ValueError, match=rf"^{argname}(?!\w)"):
+        get_backbone(name, **kwargs)
+
+
+def test_get_backbone_accepts_numpy_integers(random_backbones):
+    bb = random_backbones("mobilenet_v2")
+    other = get_backbone("mobilenet_v2", input_size=np.int64(bb.input_size),
+                         projection_seed=np.int32(0))
+    assert type(other.input_size) is int and other.input_size == bb.input_size
+    for a, b in zip(other.params["projection"], bb.params["projection"]):
+        np.testing.assert_array_equal(a, b)

@@ -147,3 +147,108 @@ def test_onset_weights_emphasise_the_first_anomalous_frames():
     np.testing.assert_array_equal(w[0], [1, 1, 1, 1, 5, 5, 5, 1, 1, 1, 1, 1])
     np.testing.assert_array_equal(w[1], [5, 5, 5] + [1] * 9)
     np.testing.assert_array_equal(w[2], np.ones(12))  # a normal episode
+
+
+# ----------------------------------------------------------------------------- argument checks
+
+
+def _tiny_episodes(frames=True, skill=0):
+    from ivadjax._types import Episodes
+
+    b, t, tf = 2, 6, 3
+    rng = np.random.default_rng(0)
+    return Episodes(
+        features=np.zeros((b, t, 2), np.float32), phase=np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1)),
+        skill=np.full((b, t), skill, np.int32), label=np.zeros((b, t), bool), anomaly=np.zeros((b,), np.int32),
+        frames=rng.integers(0, 256, (b, tf, 8, 8, 3), dtype=np.uint8) if frames else None,
+        frame_index=np.array([0, 2, 4], np.int32) if frames else None,
+        feature_names=("x", "y"), skill_names=("s",))
+
+
+class _StubBackbone:
+    def extract(self, images):  # never reached: the checks come first
+        raise AssertionError("extract called")
+
+
+_EPS_IN = synthetic(7, b=6, t=20)
+_GATE_KW = dict(key=jax.random.key(0), expert_names=("a", "b"), num_skills=1, epochs=1)
+
+
+def _train(**over):
+    return moe.train_gate(*_EPS_IN, **(_GATE_KW | over))
+
+
+@pytest.mark.parametrize("argname,call", [
+    ("key", lambda: _train(key=0)),
+    ("expert_names", lambda: _train(expert_names="ab")),
+    ("num_skills", lambda: _train(num_skills=0)),
+    ("epochs", lambda: _train(epochs=0)),
+    ("epochs", lambda: _train(epochs=2.0)),
+    ("patience", lambda: _train(patience=0)),
+    ("batch_size", lambda: _train(batch_size=0)),
+    ("hidden", lambda: _train(hidden=0)),
+    ("kernel", lambda: _train(kernel=1.5)),
+    ("layers", lambda: _train(layers=0)),
+    ("val_fraction", lambda: _train(val_fraction=1.0)),
+    ("learning_rate", lambda: _train(learning_rate=0.0)),
+    ("weight_decay", lambda: _train(weight_decay=-1.0)),
+    ("init_alpha", lambda: _train(init_alpha=0.0)),
+    ("pos_weight", lambda: _train(pos_weight=float("nan"))),
+    ("early_frames", lambda: _train(early_frames=-1)),
+    ("early_weight", lambda: _train(early_weight=0.0)),
+    ("skill", lambda: moe.train_gate(*_EPS_IN[:3], _EPS_IN[3].astype(np.float32), **_GATE_KW)),
+    ("label", lambda: moe.train_gate(_EPS_IN[0], _EPS_IN[1][:, :3], *_EPS_IN[2:], **_GATE_KW)),
+    ("gate", lambda: moe.gate_predict(None, _EPS_IN[0], _EPS_IN[2], _EPS_IN[3])),
+    ("key", lambda: moe.stage_classifier_init(3, num_skills=1)),
+    ("num_skills", lambda: moe.stage_classifier_init(jax.random.key(0), num_skills=0)),
+    (r"widths\[1\]", lambda: moe.stage_classifier_init(jax.random.key(0), num_skills=1, widths=(8, 0))),
+    ("image_size", lambda: moe.stage_classifier_init(jax.random.key(0), num_skills=1, image_size=0)),
+    ("model", lambda: moe.stage_classifier_apply(None, np.zeros((1, 8, 8, 3), np.float32),
+                                                 np.zeros(1, np.int32))),
+    ("size", lambda: moe.stage_preprocess(np.zeros((1, 8, 8, 3), np.uint8), size=0)),
+    ("frames_uint8", lambda: moe.stage_preprocess([[1, 2, 3]])),
+    ("episodes", lambda: moe.fit_stage_expert("not episodes", key=jax.random.key(0))),
+    ("episodes", lambda: moe.fit_stage_expert(_tiny_episodes(frames=False), key=jax.random.key(0))),
+    ("key", lambda: moe.fit_stage_expert(_tiny_episodes(), key=None)),
+    ("image_size", lambda: moe.fit_stage_expert(_tiny_episodes(), key=jax.random.key(0), image_size=1.5)),
+    ("epochs", lambda: moe.fit_stage_expert(_tiny_episodes(), key=jax.random.key(0), epochs=0)),
+    ("batch_size", lambda: moe.fit_stage_expert(_tiny_episodes(), key=jax.random.key(0), batch_size=0)),
+    ("learning_rate", lambda: moe.fit_stage_expert(_tiny_episodes(), key=jax.random.key(0),
+                                                   learning_rate=-1.0)),
+    (r"episodes\.skill", lambda: moe.fit_stage_expert(_tiny_episodes(skill=1), key=jax.random.key(0))),
+    ("expert", lambda: moe.stage_expert_detect(None, _tiny_episodes())),
+    ("bank_episodes", lambda: moe.fit_visual_knn(_tiny_episodes(frames=False), _tiny_episodes(),
+                                                 _StubBackbone())),
+    ("calib_episodes", lambda: moe.fit_visual_knn(_tiny_episodes(), None, _StubBackbone())),
+    ("backbone", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), None)),
+    ("k", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(), k=0)),
+    ("top_images", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(),
+                                              top_images=2.0)),
+    ("refine", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(), refine=-1)),
+    ("threshold_quantile", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(),
+                                                      threshold_quantile=1.5)),
+    ("alpha", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(), alpha=-1.0)),
+    ("batch_size", lambda: moe.fit_visual_knn(_tiny_episodes(), _tiny_episodes(), _StubBackbone(),
+                                              batch_size=0)),
+    ("model", lambda: moe.visual_knn_detect(None, _StubBackbone(), _tiny_episodes())),
+])
+def test_bad_arguments_name_the_argument(argname, call):
+    with pytest.raises(ValueError, match=rf"^{argname}(?!\w)"):
+        call()
+
+
+def test_numpy_integers_are_accepted_and_the_confidence_is_eq_5():
+    gate, hist = _train(epochs=np.int64(2), batch_size=np.int32(2), hidden=np.int64(4))
+    assert len(hist["val_loss"]) == 2 and gate.hidden == 4 and type(gate.hidden) is int
+    model = moe.stage_classifier_init(jax.random.key(0), num_skills=np.int64(2), widths=(np.int32(4),))
+    assert model.num_skills == 2 and model.widths == (4,)
+    # Eq. 5 of seed 002 with its own sigma(x) = 1 / (1 + e^x), case by case, in float64.
+    from ivadjax._confidence import confidence
+    from ivadjax.gmm import gmr_confidence
+
+    eps, alpha = np.array([0.0, 0.4, 1.0, 1.7, 5.0]), 3.0
+    paper_sigma = lambda x: 1.0 / (1.0 + np.exp(x))  # noqa: E731
+    ref = np.where(eps > 1, paper_sigma(-alpha * (eps - 1)), paper_sigma(alpha * (eps - 1)))
+    np.testing.assert_allclose(np.asarray(confidence(jnp.asarray(eps), alpha)), ref, rtol=1e-6)
+    np.testing.assert_allclose(ref[2], 0.5)  # 0.5 at the threshold, rising away from it
+    assert gmr_confidence is confidence

@@ -17,10 +17,10 @@ from ivadjax.models import (
     load_safetensors,
     load_state_dict,
     load_torch,
-    save_safetensors,
-    save_torch_zip,
 )
-from ivadjax.models import _torch_io as tio
+from ivadjax.models import _torch_file
+import _torch_writers as tio
+from _torch_writers import save_safetensors, save_torch_zip
 
 
 # ----------------------------------------------------------------------------- malicious pickles
@@ -49,8 +49,8 @@ class _MkdirPayload:
 def _legacy_file(path, obj_pickle: bytes):
     """A legacy-layout torch file whose object pickle is ``obj_pickle``."""
     with open(path, "wb") as f:
-        f.write(pickle.dumps(tio._LEGACY_MAGIC, protocol=2))
-        f.write(pickle.dumps(tio._LEGACY_PROTOCOL, protocol=2))
+        f.write(pickle.dumps(_torch_file._LEGACY_MAGIC, protocol=2))
+        f.write(pickle.dumps(_torch_file._LEGACY_PROTOCOL, protocol=2))
         f.write(pickle.dumps({"protocol_version": 1001, "little_endian": True}, protocol=2))
         f.write(obj_pickle)
         f.write(pickle.dumps([], protocol=2))
@@ -187,7 +187,7 @@ def _legacy_state_file(path, arrays, counts=None, truncate=0):
                               tio._op_tuple([tio._op_int(n) for n in stride]), b"\x89", tio._OD])
         body.append(tio._op_str(k) + tio._op_global("torch._utils", "_rebuild_tensor_v2") + args + b"Rs")
     body.append(b".")
-    raw = pickle.dumps(tio._LEGACY_MAGIC, protocol=2) + pickle.dumps(1001, protocol=2)
+    raw = pickle.dumps(_torch_file._LEGACY_MAGIC, protocol=2) + pickle.dumps(1001, protocol=2)
     raw += pickle.dumps({"protocol_version": 1001, "little_endian": True}, protocol=2)
     raw += b"".join(body) + pickle.dumps([str(i) for i in range(len(arrays))], protocol=2)
     for i, a in enumerate(arrays.values()):

@@ -30,13 +30,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ivadjax._checks import as_float_array, check_dims, is_concrete
+from ivadjax._confidence import confidence  # eq. 5, shared by every expert
 from ivadjax._types import ExpertOutput
 from ivadjax.gmm._em import fit_gmm
 from ivadjax.gmm._gmr import _condition
 from ivadjax.gmm._mixture import GMM
 
 __all__ = ["GMRDetector", "fit_gmr_detector", "make_gmr_detector", "gmr_detect",
-           "gmr_detect_modalities", "gmr_confidence"]
+           "gmr_detect_modalities"]
 
 
 @flax.struct.dataclass
@@ -65,19 +66,6 @@ class GMRDetector:
     @property
     def num_outputs(self) -> int:
         return self.gmm.num_features - self.num_inputs
-
-
-def gmr_confidence(eps: jax.Array, alpha) -> jax.Array:
-    """Eq. 5: ``sigmoid(alpha (eps - 1))`` above the threshold, ``sigmoid(-alpha (eps - 1))`` below.
-
-    Args:
-        eps: ``[...]`` distances relative to the threshold.
-        alpha: slope (>= 0); 0 gives 0.5 everywhere.
-
-    Returns:
-        ``[...]`` confidences in [0.5, 1].
-    """
-    return jax.nn.sigmoid(alpha * jnp.abs(eps - 1.0))
 
 
 def _check_modalities(modalities: Mapping[str, Sequence[int]], num_outputs: int):
@@ -113,7 +101,7 @@ def _detect_modalities(det: GMRDetector, x_in, x_out):
     dist, k = _distances(det, x_in, x_out)  # [M, N], [N]
     thr = det.d_max[:, k]  # [M, N]
     eps = dist / thr
-    return ExpertOutput(score=dist, eps=eps, pred=eps > 1.0, conf=gmr_confidence(eps, det.alpha))
+    return ExpertOutput(score=dist, eps=eps, pred=eps > 1.0, conf=confidence(eps, det.alpha))
 
 
 def _fuse_modalities(per: ExpertOutput) -> ExpertOutput:

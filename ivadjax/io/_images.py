@@ -17,6 +17,8 @@ from typing import List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ivadjax._checks import check_array, check_positive_int
+
 __all__ = [
     "IMAGE_EXTENSIONS",
     "ImageFolderLayout",
@@ -51,10 +53,23 @@ def list_images(folder: str | os.PathLike) -> List[str]:
     return [os.path.join(folder, n) for n in names]
 
 
+def _check_size(size, name: str = "size") -> Optional[Tuple[int, int]]:
+    """``None``, ``S`` or ``(H, W)`` -> ``None`` or ``(H, W)`` of positive ints."""
+    if size is None:
+        return None
+    if isinstance(size, (int, np.integer)) and not isinstance(size, bool):
+        s = check_positive_int(name, size)
+        return (s, s)
+    if not isinstance(size, (tuple, list)) or len(size) != 2:
+        raise ValueError(f"{name} must be an integer S or a pair (H, W), got {size!r}")
+    return check_positive_int(f"{name}[0]", size[0]), check_positive_int(f"{name}[1]", size[1])
+
+
 def _resize(img: np.ndarray, size, interpolation) -> np.ndarray:
+    size = _check_size(size)
     if size is None:
         return img
-    h, w = (size, size) if isinstance(size, (int, np.integer)) else size
+    h, w = size
     if img.shape[:2] == (h, w):
         return img
     return _cv2().resize(img, (int(w), int(h)), interpolation=interpolation)
@@ -71,6 +86,7 @@ def read_image(path: str | os.PathLike, size: int | Tuple[int, int] | None = Non
     Raises:
         ValueError: if the file cannot be read as an image.
     """
+    size = _check_size(size)
     cv2 = _cv2()
     path = os.fspath(path)
     img = cv2.imread(path, cv2.IMREAD_COLOR)
@@ -78,7 +94,7 @@ def read_image(path: str | os.PathLike, size: int | Tuple[int, int] | None = Non
         raise ValueError(f"cannot read image {path!r}")
     img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if size is not None:
-        h, w = (size, size) if isinstance(size, (int, np.integer)) else size
+        h, w = size
         shrink = h < img.shape[0] or w < img.shape[1]
         img = _resize(img, (h, w), cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
     return np.ascontiguousarray(img)
@@ -86,8 +102,11 @@ def read_image(path: str | os.PathLike, size: int | Tuple[int, int] | None = Non
 
 def read_images(paths: Sequence[str], size: int | Tuple[int, int]) -> np.ndarray:
     """Images resized to one size, stacked as uint8 ``[N, H, W, 3]``."""
-    if isinstance(size, (int, np.integer)):
-        size = (int(size), int(size))
+    if isinstance(paths, (str, bytes, os.PathLike)):
+        raise ValueError(f"paths must be a sequence of image paths, got the single path {paths!r}")
+    size = _check_size(size)
+    if size is None:
+        raise ValueError("size must be given (an integer S or a pair (H, W)) to stack the images")
     if not paths:
         return np.zeros((0, *size, 3), np.uint8)
     return np.stack([read_image(p, size) for p in paths])
@@ -105,10 +124,13 @@ def read_mask(path: str | os.PathLike, size: int | Tuple[int, int] | None = None
 
 def write_image(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Writes uint8 RGB ``[H, W, 3]`` (format from the extension); creates the folder."""
+    rgb = check_array("rgb", np.asarray(rgb), rank=3, dims="[H, W, 3]")
+    if rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be uint8 [H, W, 3], got {rgb.dtype} {rgb.shape}")
     cv2 = _cv2()
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    if not cv2.imwrite(path, cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR)):
+    if not cv2.imwrite(path, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
         raise ValueError(f"cannot write image {path!r}")
 
 

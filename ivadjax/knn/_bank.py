@@ -10,7 +10,8 @@ import jax
 import jax.numpy as jnp
 
 from ivadjax.knn._coreset import greedy_coreset
-from ivadjax.knn._search import check_finite, l2_normalize
+from ivadjax._checks import check_array, check_key, check_positive_int, check_range
+from ivadjax.knn._search import l2_normalize
 
 __all__ = ["Bank", "build_bank", "flatten_patches"]
 
@@ -109,25 +110,23 @@ def build_bank(
     n, p, c = flat.shape
     if n == 0 or p == 0 or c == 0:
         raise ValueError(f"patches is an empty bank (shape {patches.shape})")
-    if getattr(global_features, "ndim", None) != 2 or global_features.shape[0] != n:
-        raise ValueError(
-            f"global_features must be [N={n}, G], got shape {getattr(global_features, 'shape', None)}"
-        )
+    check_array("global_features", global_features, rank=2, dims=f"[N={n}, G]")
+    if global_features.shape[0] != n:
+        raise ValueError(f"global_features must be [N={n}, G], got shape {global_features.shape}")
     if global_features.shape[1] == 0:
         raise ValueError("global_features has G=0 channels")
-    for name, x in (("patches", flat), ("global_features", global_features)):
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            raise ValueError(f"{name} must be floating point, got dtype {x.dtype}")
-        check_finite(name, x)
+    check_array("patches", flat, floating=True, finite=True)
+    check_array("global_features", global_features, floating=True, finite=True)
+    if projection_dim is not None:
+        projection_dim = check_positive_int("projection_dim", projection_dim)
     flat = l2_normalize(jnp.asarray(flat, jnp.float32))
     glob = l2_normalize(jnp.asarray(global_features, jnp.float32))
     core_p = core_i = None
     if coreset_ratio is not None:
-        ratio = float(coreset_ratio)
-        if not 0.0 < ratio <= 1.0:
-            raise ValueError(f"coreset_ratio must be in (0, 1], got {coreset_ratio}")
+        ratio = check_range("coreset_ratio", coreset_ratio, low=0.0, high=1.0, low_open=True)
         if key is None:
             raise ValueError("build_bank needs key= when coreset_ratio is given")
+        check_key("key", key)
         num = max(1, math.ceil(ratio * n * p))
         allp = flat.reshape(n * p, c)
         core_i = greedy_coreset(allp, num, key=key, projection_dim=projection_dim)

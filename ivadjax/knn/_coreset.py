@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ivadjax._checks import check_array, check_int, check_key, check_positive_int
+
 __all__ = ["greedy_coreset", "random_projection"]
 
 
@@ -17,6 +19,9 @@ def random_projection(key: jax.Array, dim_in: int, dim_out: int) -> jax.Array:
     Entries are ``N(0, 1 / dim_out)`` so that squared distances are preserved in
     expectation.
     """
+    check_key("key", key)
+    dim_in = check_positive_int("dim_in", dim_in)
+    dim_out = check_positive_int("dim_out", dim_out)
     return jax.random.normal(key, (dim_in, dim_out), jnp.float32) / jnp.sqrt(float(dim_out))
 
 
@@ -80,12 +85,14 @@ def greedy_coreset(
     Returns:
         ``[num_select]`` int32 distinct indices into ``features``, in selection order.
     """
-    if features.ndim != 2:
-        raise ValueError(f"features must be [M, C], got shape {features.shape}")
+    check_array("features", features, rank=2, dims="[M, C]")
+    check_key("key", key)
     m, c = features.shape
-    num_select = int(num_select)
+    num_select = check_int("num_select", num_select)
     if not 1 <= num_select <= m:
         raise ValueError(f"num_select must be in [1, M={m}], got {num_select}")
+    if projection_dim is not None:
+        projection_dim = check_positive_int("projection_dim", projection_dim)
     k_proj, k_start = jax.random.split(key)
     x = features.astype(jnp.float32)
     if projection_dim is not None and projection_dim < c:

@@ -10,8 +10,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ivadjax._checks import check_array, check_choice, check_int, check_positive_int
 from ivadjax.knn._bank import Bank, flatten_patches
-from ivadjax.knn._search import EXACT, check_finite, default_chunks, knn_core, l2_normalize, tile_top_k
+from ivadjax.knn._search import EXACT, default_chunks, knn_core, l2_normalize, tile_top_k
 
 __all__ = ["score", "box_filter", "MODES"]
 
@@ -117,24 +118,25 @@ def check_score_args(bank: Bank, patches, global_features, *, k, top_images, ref
     """Validates :func:`score`'s arguments; returns (patches [B, P, C], grid, k, top_images)."""
     if not isinstance(bank, Bank):
         raise ValueError(f"bank must be an ivadjax.knn.Bank (from build_bank), got {type(bank).__name__}")
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    check_choice("mode", mode, MODES)
     flat, grid = flatten_patches("patches", patches, grid)
     b, p, c = flat.shape
     grid = _infer_grid(p, grid, bank.grid)
     if c != bank.channels:
         raise ValueError(f"patches have C={c} channels but the bank has C={bank.channels} (shape {patches.shape})")
-    if getattr(global_features, "ndim", None) != 2 or global_features.shape[0] != b:
-        raise ValueError(f"global_features must be [B={b}, G], got shape {getattr(global_features, 'shape', None)}")
+    check_array("global_features", global_features, rank=2, dims=f"[B={b}, G]")
+    if global_features.shape[0] != b:
+        raise ValueError(f"global_features must be [B={b}, G], got shape {global_features.shape}")
     gdim = bank.global_features.shape[1]
     if global_features.shape[1] != gdim:
         raise ValueError(
             f"global_features have G={global_features.shape[1]} channels but the bank has G={gdim}"
         )
-    k = int(k)
+    k = check_int("k", k)
+    refine = check_int("refine", refine, minimum=0)
     if mode == "two_stage":
         n = bank.num_images
-        top_images = int(top_images)
+        top_images = check_int("top_images", top_images)
         if not 1 <= top_images <= n:
             raise ValueError(f"top_images must be in [1, N={n}] (bank images), got {top_images}")
         avail = top_images * bank.patches_per_image
@@ -147,8 +149,6 @@ def check_score_args(bank: Bank, patches, global_features, *, k, top_images, ref
         m = bank.patchcore_keys().shape[0]
         if not 1 <= k <= m:
             raise ValueError(f"k must be in [1, M={m}] (the bank size), got k={k}")
-    if int(refine) < 0:
-        raise ValueError(f"refine must be >= 0, got {refine}")
     return flat, grid, k, top_images
 
 
@@ -208,9 +208,11 @@ def score(
     flat, grid, k, top_images = check_score_args(
         bank, patches, global_features, k=k, top_images=top_images, refine=refine, grid=grid, mode=mode
     )
-    check_finite("patches", flat)
-    check_finite("global_features", global_features)
+    check_array("patches", flat, floating=True, finite=True)
+    check_array("global_features", global_features, floating=True, finite=True)
     b = flat.shape[0]
+    if batch_size is not None:
+        batch_size = check_positive_int("batch_size", batch_size)
     if batch_size is None:
         per_image = max(1, top_images) * bank.patches_per_image * bank.channels * 4
         batch_size = max(1, min(b, (256 * 2**20) // per_image))

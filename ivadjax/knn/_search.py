@@ -34,6 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ivadjax._checks import check_array, check_int, check_positive_int, is_concrete
+
 __all__ = ["knn"]
 
 # Norms below this are treated as zero vectors (cosine similarity 0 with everything).
@@ -287,30 +289,6 @@ def _knn_jit(queries, keys, *, k, chunk_size, query_chunk):
     return sims, idx, finite
 
 
-def check_2d(name: str, x, dim_name: str = "C") -> None:
-    if getattr(x, "ndim", None) != 2:
-        raise ValueError(f"{name} must be a 2-D array [N, {dim_name}], got shape {getattr(x, 'shape', None)}")
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        raise ValueError(f"{name} must be floating point, got dtype {x.dtype}")
-
-
-try:  # public location on the jax versions this runs on; private fallback for newer ones
-    _Tracer = jax.core.Tracer
-except AttributeError:  # pragma: no cover
-    from jax._src.core import Tracer as _Tracer
-
-
-def is_concrete(*xs) -> bool:
-    """True if none of ``xs`` is a tracer (i.e. we are not inside jit / vmap / grad)."""
-    return not any(isinstance(x, _Tracer) for x in xs)
-
-
-def check_finite(name: str, x) -> None:
-    """``ValueError`` if concrete ``x`` holds NaN or inf (skipped under tracing)."""
-    if is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
-        raise ValueError(f"{name} contains NaN or inf values")
-
-
 def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: int | None = None):
     """Exact cosine k-nearest neighbours of each query among the keys.
 
@@ -347,8 +325,8 @@ def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: in
     """
     queries = queries if hasattr(queries, "ndim") else np.asarray(queries, np.float32)
     keys = keys if hasattr(keys, "ndim") else np.asarray(keys, np.float32)
-    check_2d("queries", queries)
-    check_2d("keys", keys)
+    check_array("queries", queries, rank=2, dims="[Q, C]", floating=True)
+    check_array("keys", keys, rank=2, dims="[M, C]", floating=True)
     if queries.shape[1] != keys.shape[1]:
         raise ValueError(
             f"queries and keys must have the same number of channels, got queries {queries.shape} "
@@ -357,17 +335,15 @@ def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: in
     num_m = keys.shape[0]
     if num_m == 0:
         raise ValueError(f"keys is an empty bank (shape {keys.shape})")
-    k = int(k)
+    k = check_int("k", k)
     if k < 1 or k > num_m:
         raise ValueError(f"k must be in [1, M={num_m}] (the bank size), got k={k}")
     num_q = queries.shape[0]
     if num_q == 0:
         return jnp.zeros((0, k), keys.dtype), jnp.zeros((0, k), jnp.int32)
     qc_d, mc_d = default_chunks(num_q, num_m, keys.shape[1])
-    mc = int(chunk_size) if chunk_size is not None else mc_d
-    qc = int(query_chunk) if query_chunk is not None else qc_d
-    if mc < 1 or qc < 1:
-        raise ValueError(f"chunk_size and query_chunk must be >= 1, got {chunk_size}, {query_chunk}")
+    mc = check_positive_int("chunk_size", chunk_size) if chunk_size is not None else mc_d
+    qc = check_positive_int("query_chunk", query_chunk) if query_chunk is not None else qc_d
     sims, idx, finite = _knn_jit(queries, keys, k=k, chunk_size=min(mc, num_m), query_chunk=min(qc, num_q))
     if is_concrete(finite) and not bool(finite):
         raise ValueError("queries or keys contain NaN or inf values")

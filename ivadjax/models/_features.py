@@ -16,6 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ivadjax._checks import check_array
+
 __all__ = [
     "IMAGENET_MEAN", "IMAGENET_STD", "l2_normalize", "make_projections",
     "preprocess", "multi_stage_patches", "token_global", "check_images",
@@ -62,6 +64,7 @@ def check_images(images, arg: str = "images_uint8") -> np.ndarray | jax.Array:
     """Validate ``[B, H, W, 3]`` uint8 images; ``ValueError`` naming ``arg`` otherwise."""
     if not hasattr(images, "shape") or not hasattr(images, "dtype"):
         images = np.asarray(images)
+    check_array(arg, images)
     if images.ndim != 4:
         raise ValueError(f"{arg} must have shape [B, H, W, 3], got shape {tuple(images.shape)}")
     if images.shape[-1] != 3:

@@ -4,25 +4,39 @@
 - Experts over episodes: ``fit_visual_knn`` / ``visual_knn_detect`` (seed 001 on task
   frames), ``fit_stage_expert`` / ``stage_expert_detect`` (seed 002 eqs. 9-10); the GMR
   expert is in ``ivadjax.gmm`` (``fit_skill_gmr``).
+- The stage classifier network that ``fit_stage_expert`` trains: ``STAGES``,
+  ``StageClassifier``, ``StageModel``, ``stage_classifier_init``,
+  ``stage_classifier_apply``, ``stage_preprocess``.
 - Fusion: ``winner_takes_all`` (seed 002 eq. 11) and the learned gate
-  (``train_gate``, ``gate_predict``), a causal mixture of calibrated experts, and its
-  online form frame by frame (``gate_stream_init``, ``gate_stream_step``).
+  (``train_gate``, ``gate_predict``; network ``CausalGateNet``), a causal mixture of
+  calibrated experts, and its online form frame by frame (``gate_stream_init``,
+  ``gate_stream_step``).
+
+Modules: ``_frames`` (camera frames of episodes), ``_visual_knn``, ``_stage`` (the
+network), ``_stage_expert``, ``_fusion``, ``_gate_net`` (the network), ``_gate``.
+Experts import neither the fusion nor the gate modules.
 """
 
 from ivadjax._types import ExpertOutput
-from ivadjax.moe._experts import (StageExpert, VisualKNN, expected_stages, fit_stage_expert,
-                                  fit_visual_knn, hold_frames, stage_expert_detect,
-                                  stage_output, stage_targets, visual_knn_detect)
+from ivadjax.moe._frames import hold_frames
 from ivadjax.moe._fusion import stack_outputs, winner_takes_all
 from ivadjax.moe._gate import (Gate, GateOutput, GateStream, gate_calibration, gate_predict,
                                gate_stream_init, gate_stream_step, onset_weights, train_gate)
+from ivadjax.moe._gate_net import CausalGateNet
+from ivadjax.moe._stage import (STAGES, StageClassifier, StageModel, stage_classifier_apply,
+                                stage_classifier_init, stage_preprocess)
+from ivadjax.moe._stage_expert import (StageExpert, expected_stages, fit_stage_expert,
+                                       stage_expert_detect, stage_output, stage_targets)
+from ivadjax.moe._visual_knn import VisualKNN, fit_visual_knn, visual_knn_detect
 
 __all__ = [
     "ExpertOutput",
     "winner_takes_all", "stack_outputs",
     "Gate", "GateOutput", "train_gate", "gate_predict", "gate_calibration", "onset_weights",
-    "GateStream", "gate_stream_init", "gate_stream_step",
+    "GateStream", "gate_stream_init", "gate_stream_step", "CausalGateNet",
     "VisualKNN", "fit_visual_knn", "visual_knn_detect",
     "StageExpert", "fit_stage_expert", "stage_expert_detect", "stage_output",
     "expected_stages", "stage_targets", "hold_frames",
+    "STAGES", "StageClassifier", "StageModel", "stage_classifier_init",
+    "stage_classifier_apply", "stage_preprocess",
 ]

@@ -9,7 +9,7 @@ scale ``s_e`` and a slope ``alpha_e``:
     p_e    = sigmoid(alpha_e (eps'_e - 1))          calibrated anomaly probability
     c_e    = sigmoid(alpha_e |eps'_e - 1|)          confidence, as eq. 5
 
-A causal temporal network (``ivadjax.models.CausalGateNet``) reads
+A causal temporal network (``CausalGateNet``, ``ivadjax/moe/_gate_net.py``) reads
 ``[log eps'_e, p_e, c_e]`` of all experts, the phase and the skill, and outputs
 mixture weights ``w_e(t)``; the fused anomaly probability is
 
@@ -35,8 +35,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ivadjax._checks import as_float_array, check_positive_int
-from ivadjax.models._gate import CausalGateNet
+from ivadjax._checks import (as_float_array, check_array, check_key, check_positive_int,
+                             check_range, is_concrete)
+from ivadjax.moe._gate_net import CausalGateNet
 
 __all__ = ["Gate", "GateOutput", "GateStream", "train_gate", "gate_predict",
            "gate_calibration", "onset_weights", "gate_stream_init", "gate_stream_step"]
@@ -113,15 +114,16 @@ def _check_inputs(eps, phase, skill, num_skills, label=None):
     if phase.shape != (b, t):
         raise ValueError(f"phase must have shape {(b, t)} like eps[:, :, 0], got "
                          f"{tuple(phase.shape)}")
-    skill = jnp.asarray(skill)
+    skill = check_array("skill", jnp.asarray(skill))
     if skill.shape != (b, t) or not jnp.issubdtype(skill.dtype, jnp.integer):
         raise ValueError(f"skill must be an integer array of shape {(b, t)}, got "
                          f"{skill.dtype}{tuple(skill.shape)}")
-    if int(jnp.min(skill)) < 0 or int(jnp.max(skill)) >= num_skills:
-        raise ValueError(f"skill values must be in [0, {num_skills}), got "
-                         f"[{int(jnp.min(skill))}, {int(jnp.max(skill))}]")
+    if is_concrete(skill) and skill.size:
+        lo, hi = int(jnp.min(skill)), int(jnp.max(skill))
+        if lo < 0 or hi >= num_skills:
+            raise ValueError(f"skill values must be in [0, {num_skills}), got [{lo}, {hi}]")
     if label is not None:
-        label = jnp.asarray(label)
+        label = check_array("label", jnp.asarray(label))
         if label.shape != (b, t):
             raise ValueError(f"label must have shape {(b, t)}, got {tuple(label.shape)}")
     return eps, phase, skill.astype(jnp.int32), label
@@ -197,21 +199,31 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
         ``(gate, history)``: the parameters of the best validation epoch, and a dict
         with ``train_loss`` and ``val_loss`` per epoch and ``best_epoch``.
     """
+    key = check_key("key", key)
+    if isinstance(expert_names, str):
+        raise ValueError(f"expert_names must be a sequence of names, got the string {expert_names!r}")
     names = tuple(str(n) for n in expert_names)
     num_skills = check_positive_int("num_skills", num_skills)
     eps, phase, skill, label = _check_inputs(eps, phase, skill, num_skills, label)
     b, t, e = eps.shape
     if len(names) != e:
         raise ValueError(f"expert_names has {len(names)} names for {e} experts in eps")
-    if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    val_fraction = check_range("val_fraction", val_fraction, low=0.0, high=1.0,
+                               low_open=True, high_open=True)
     n_val = max(1, int(round(b * val_fraction)))
     if b - n_val < 1:
         raise ValueError(f"need at least 2 episodes to train with a validation split, got {b}")
     epochs = check_positive_int("epochs", epochs)
+    patience = check_positive_int("patience", patience)
+    hidden = check_positive_int("hidden", hidden)
+    kernel = check_positive_int("kernel", kernel)
+    layers = check_positive_int("layers", layers)
+    learning_rate = check_range("learning_rate", learning_rate, low=0.0, low_open=True)
+    weight_decay = check_range("weight_decay", weight_decay, low=0.0)
+    init_alpha = check_range("init_alpha", init_alpha, low=0.0, low_open=True)
+    pos_weight = check_range("pos_weight", pos_weight, low=0.0, low_open=True)
     early_frames = check_positive_int("early_frames", early_frames, minimum=0)
-    if not (math.isfinite(early_weight) and early_weight > 0):
-        raise ValueError(f"early_weight must be a positive number, got {early_weight!r}")
+    early_weight = check_range("early_weight", early_weight, low=0.0, low_open=True)
     batch_size = min(check_positive_int("batch_size", batch_size), b - n_val)
     label = label.astype(bool)
     k_init, k_split, k_epochs = jax.random.split(key, 3)
@@ -261,6 +273,8 @@ def gate_predict(gate: Gate, eps, phase, skill) -> GateOutput:
     Returns:
         ``GateOutput`` (``prob``, ``pred``, ``weights``, ``expert_prob``).
     """
+    if not isinstance(gate, Gate):
+        raise ValueError(f"gate must be a Gate (from train_gate), got {type(gate).__name__}")
     eps, phase, skill, _ = _check_inputs(eps, phase, skill, gate.num_skills)
     if eps.shape[-1] != len(gate.expert_names):
         raise ValueError(f"eps has {eps.shape[-1]} experts, the gate was trained on "

@@ -1,9 +1,10 @@
-"""Learned stage classifier: frame + skill -> {pre, effect, unsatisfied} (seed 002, §III-C).
+"""Learned stage classifier network: frame + skill -> {pre, effect, unsatisfied} (seed 002, §III-C).
 
 A small CNN embeds a low-resolution camera frame; a learned embedding of the
 skill index is concatenated to the pooled image features, and an MLP gives
 logits over the three stages. The expected stage set ``g(s)`` for the motion
-phase is applied elsewhere (the visual expert); this module only classifies.
+phase is applied by the stage expert (``ivadjax/moe/_stage_expert.py``), which
+trains this network; this module only classifies.
 
 Example:
     >>> import jax, numpy as np
@@ -23,6 +24,9 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ivadjax._checks import check_array, check_key, check_positive_int, is_concrete
+from ivadjax.models._features import check_images
 
 __all__ = ["STAGES", "StageClassifier", "StageModel", "stage_classifier_init",
            "stage_classifier_apply", "stage_preprocess"]
@@ -75,24 +79,24 @@ class StageClassifier(nn.Module):
 
 
 def _check(frames, skill, num_skills=None):
+    check_array("frames", frames)
+    check_array("skill", skill)
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must have shape [B, H, W, 3], got {tuple(frames.shape)}")
     if skill.ndim != 1 or skill.shape[0] != frames.shape[0]:
         raise ValueError(f"skill must have shape [B] = [{frames.shape[0]}], got {tuple(skill.shape)}")
     if not jnp.issubdtype(skill.dtype, jnp.integer):
         raise ValueError(f"skill must be integer skill indices, got dtype {skill.dtype}")
-    if num_skills is not None and isinstance(skill, np.ndarray) and skill.size:
-        if skill.min() < 0 or skill.max() >= num_skills:
-            raise ValueError(f"skill indices must be in [0, {num_skills}), got range "
-                             f"[{skill.min()}, {skill.max()}]")
+    if num_skills is not None and is_concrete(skill) and skill.size:
+        lo, hi = int(skill.min()), int(skill.max())
+        if lo < 0 or hi >= num_skills:
+            raise ValueError(f"skill indices must be in [0, {num_skills}), got range [{lo}, {hi}]")
 
 
 def stage_preprocess(frames_uint8, size: int = 64) -> jax.Array:
     """uint8 ``[B, H, W, 3]`` -> float32 ``[B, size, size, 3]`` in [0, 1] (bilinear, antialiased)."""
-    frames_uint8 = jnp.asarray(frames_uint8)
-    if frames_uint8.ndim != 4 or frames_uint8.shape[-1] != 3 or frames_uint8.dtype != jnp.uint8:
-        raise ValueError("frames_uint8 must be uint8 [B, H, W, 3], got "
-                         f"{frames_uint8.dtype} {tuple(frames_uint8.shape)}")
+    frames_uint8 = jnp.asarray(check_images(frames_uint8, "frames_uint8"))
+    size = check_positive_int("size", size)
     x = frames_uint8.astype(jnp.float32) / 255.0
     if x.shape[1:3] != (size, size):
         x = jax.image.resize(x, (x.shape[0], size, size, 3), "bilinear")
@@ -137,10 +141,12 @@ def stage_classifier_init(key: jax.Array, num_skills: int, *, image_size: int = 
     Returns:
         A :class:`StageModel`.
     """
-    if not isinstance(num_skills, (int, np.integer)) or num_skills < 1:
-        raise ValueError(f"num_skills must be a positive int, got {num_skills!r}")
-    model = StageModel(params=None, num_skills=int(num_skills), widths=tuple(int(w) for w in widths),
-                       embed_dim=int(embed_dim), hidden=int(hidden))
+    key = check_key("key", key)
+    model = StageModel(params=None, num_skills=check_positive_int("num_skills", num_skills),
+                       widths=tuple(check_positive_int(f"widths[{i}]", w) for i, w in enumerate(widths)),
+                       embed_dim=check_positive_int("embed_dim", embed_dim),
+                       hidden=check_positive_int("hidden", hidden))
+    image_size = check_positive_int("image_size", image_size)
     frames = jnp.zeros((1, image_size, image_size, 3), jnp.float32)
     template = jax.eval_shape(model.module.init, key, frames, jnp.zeros((1,), jnp.int32))["params"]
     return model.replace(params=_init_like(template, key))
@@ -189,5 +195,8 @@ def stage_classifier_apply(model: StageModel, frames: jax.Array, skill: jax.Arra
         ValueError: wrong shapes or dtype, or (for concrete numpy input) a skill
             index out of range.
     """
+    if not isinstance(model, StageModel):
+        raise ValueError(f"model must be a StageModel (from stage_classifier_init), got "
+                         f"{type(model).__name__}")
     _check(frames, skill, model.num_skills)
     return model.module.apply({"params": model.params}, frames, skill)

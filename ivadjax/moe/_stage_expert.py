@@ -1,0 +1,173 @@
+"""The stage-classifier expert over episodes (seed 002 §III-C, the ConditionNet role).
+
+A small CNN (``ivadjax/moe/_stage.py``) maps frame + skill to {pre, effect,
+unsatisfied}; the expected stages ``g(s)`` follow the motion phase, and eqs. 9-10
+give the prediction and confidence. Results per camera frame are held per physics
+frame (``hold_frames``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ivadjax._checks import check_episodes, check_key, check_positive_int, check_range
+from ivadjax._types import Episodes, ExpertOutput
+from ivadjax.moe._frames import batched, episode_frames, hold_frames
+from ivadjax.moe._stage import StageModel, stage_classifier_apply, stage_classifier_init, stage_preprocess
+
+__all__ = ["StageExpert", "stage_targets", "expected_stages", "fit_stage_expert",
+           "stage_expert_detect", "stage_output"]
+
+PRE, EFFECT, UNSATISFIED = 0, 1, 2
+
+
+def expected_stages(phase, *, pre_until: float = 0.35, effect_from: float = 0.65) -> np.ndarray:
+    """``g(s)`` as a mask ``[..., 3]`` over (pre, effect, unsatisfied).
+
+    Early in a skill only ``pre`` is expected, late only ``effect``, and both in the
+    transition between; ``unsatisfied`` is never expected. (Seed 002 sets this map by
+    hand per skill; this is the same map for every skill, on the normalised phase.)
+    """
+    phase = np.asarray(phase)
+    pre = phase < effect_from
+    eff = phase >= pre_until
+    return np.stack([pre, eff, np.zeros_like(pre)], axis=-1)
+
+
+def stage_targets(phase, label, *, split: float = 0.5) -> np.ndarray:
+    """Training classes per frame: ``unsatisfied`` where the ground truth is anomalous,
+    else ``pre`` before ``split`` of the skill's phase and ``effect`` after."""
+    phase, label = np.asarray(phase), np.asarray(label, bool)
+    return np.where(label, UNSATISFIED, np.where(phase < split, PRE, EFFECT)).astype(np.int32)
+
+
+@flax.struct.dataclass
+class StageExpert:
+    """A trained stage classifier with its input size (pytree)."""
+
+    model: StageModel
+    image_size: int = flax.struct.field(pytree_node=False, default=64)
+
+
+def stage_output(probs, expected) -> ExpertOutput:
+    """Eqs. 9-10 from class probabilities ``[..., 3]`` and the expected mask ``g(s)``.
+
+    If the most probable stage is expected: no anomaly, confidence
+    ``max_x O(x) / |g(s)|`` (eq. 9); otherwise anomaly, confidence the probability
+    mass outside ``g(s)`` (eq. 10). ``score`` is that mass and ``eps = score / 0.5``.
+    """
+    probs = jnp.asarray(probs)
+    expected = jnp.asarray(expected, bool)
+    top = jnp.argmax(probs, axis=-1)
+    in_set = jnp.take_along_axis(expected, top[..., None], axis=-1)[..., 0]
+    outside = jnp.sum(jnp.where(expected, 0.0, probs), axis=-1)
+    size = jnp.maximum(jnp.sum(expected, axis=-1), 1)
+    conf = jnp.where(in_set, jnp.max(probs, axis=-1) / size, outside)
+    return ExpertOutput(score=outside, eps=outside / 0.5, pred=~in_set, conf=conf)
+
+
+def _stage_inputs(episodes: Episodes, image_size: int, num_skills: int, name: str):
+    """Preprocessed frames ``[B * Tf, S, S, 3]``, their skills, phases and labels ``[B, Tf]``."""
+    frames, fidx = episode_frames(episodes, name)
+    b, tf = frames.shape[:2]
+    x = batched(lambda f: stage_preprocess(f, image_size), frames.reshape((-1,) + frames.shape[2:]),
+                512)
+    skill = np.asarray(episodes.skill)[:, fidx].reshape(-1).astype(np.int32)
+    if skill.size and (skill.min() < 0 or skill.max() >= num_skills):
+        raise ValueError(f"{name}.skill must hold indices in [0, {num_skills}) at the camera "
+                         f"frames, got range [{skill.min()}, {skill.max()}]")
+    phase = np.asarray(episodes.phase)[:, fidx]
+    return x, skill, phase, np.asarray(episodes.label)[:, fidx], (b, tf)
+
+
+@functools.partial(jax.jit, static_argnames=("hyper",))
+def _stage_step(model, opt_state, xb, sb, yb, class_weight, *, hyper):
+    """One AdamW step of class-balanced cross-entropy (compiled once per shape)."""
+    opt = optax.adamw(hyper[0], weight_decay=hyper[1])
+
+    def loss_fn(params):
+        logits = stage_classifier_apply(model.replace(params=params), xb, sb)
+        ce = optax.softmax_cross_entropy_with_integer_labels(logits, yb)
+        w = class_weight[yb]
+        return jnp.sum(w * ce) / jnp.sum(w)
+
+    g = jax.grad(loss_fn)(model.params)
+    upd, opt_state = opt.update(g, opt_state, model.params)
+    return optax.apply_updates(model.params, upd), opt_state
+
+
+@jax.jit
+def _stage_probs(model, xb, sb):
+    return jax.nn.softmax(stage_classifier_apply(model, xb, sb))
+
+
+def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: int = 8,
+                     batch_size: int = 128, learning_rate: float = 2e-3) -> StageExpert:
+    """Trains the stage classifier on simulated successes and failures.
+
+    Targets per frame are ``stage_targets(phase, label)``; the loss is class-balanced
+    cross-entropy, minimised with AdamW over shuffled minibatches of frames.
+
+    Args:
+        episodes: labelled episodes with uint8 camera frames and named skills.
+        key: PRNG key (initialisation and minibatch order).
+        image_size: side S of the classifier's input frames.
+        epochs, batch_size: passes over the frames and frames per step (``>= 1``).
+        learning_rate: AdamW step size, ``> 0``.
+
+    Returns:
+        A :class:`StageExpert`.
+
+    Raises:
+        ValueError: episodes without uint8 camera frames or skill names, skill
+            indices outside ``skill_names``, a bad key, or a setting out of range.
+    """
+    check_episodes(episodes, frames=True)
+    if not episodes.skill_names:
+        raise ValueError("episodes.skill_names is empty: the stage classifier needs the skills")
+    key = check_key("key", key)
+    image_size = check_positive_int("image_size", image_size)
+    epochs = check_positive_int("epochs", epochs)
+    batch_size = check_positive_int("batch_size", batch_size)
+    learning_rate = check_range("learning_rate", learning_rate, low=0.0, low_open=True)
+
+    num_skills = len(episodes.skill_names)
+    x, skill, phase, label, _ = _stage_inputs(episodes, image_size, num_skills, "episodes")
+    y = stage_targets(phase, label).reshape(-1)
+    counts = np.bincount(y, minlength=3).astype(np.float32)
+    cw = jnp.asarray(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / 3, 0.0))
+    k_init, k_shuffle = jax.random.split(key)
+    model = stage_classifier_init(k_init, num_skills, image_size=image_size)
+    hyper = (learning_rate, 1e-4)
+    params, o = model.params, optax.adamw(hyper[0], weight_decay=hyper[1]).init(model.params)
+    n = len(y)
+    bs = min(batch_size, n)
+    xj, sj, yj = jnp.asarray(x), jnp.asarray(skill), jnp.asarray(y)
+    for k in jax.random.split(k_shuffle, epochs):
+        perm = np.asarray(jax.random.permutation(k, n))
+        for i in range(0, n - bs + 1, bs):
+            idx = perm[i:i + bs]
+            params, o = _stage_step(model.replace(params=params), o, xj[idx], sj[idx], yj[idx],
+                                    cw, hyper=hyper)
+    return StageExpert(model=model.replace(params=params), image_size=image_size)
+
+
+def stage_expert_detect(expert: StageExpert, episodes: Episodes) -> ExpertOutput:
+    """Eqs. 9-10 per camera frame, held per physics frame: ``[B, T]``."""
+    if not isinstance(expert, StageExpert):
+        raise ValueError(f"expert must be a StageExpert (from fit_stage_expert), got "
+                         f"{type(expert).__name__}")
+    x, skill, phase, _, (b, tf) = _stage_inputs(episodes, expert.image_size,
+                                                expert.model.num_skills, "episodes")
+    probs = np.concatenate([np.asarray(_stage_probs(expert.model, x[i:i + 512], skill[i:i + 512]))
+                            for i in range(0, len(x), 512)]).reshape(b, tf, 3)
+    out = stage_output(probs, expected_stages(phase))
+    fidx = np.asarray(episodes.frame_index)
+    return ExpertOutput(*(jnp.asarray(hold_frames(np.asarray(f), fidx, episodes.num_steps))
+                          for f in out))
