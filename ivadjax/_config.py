@@ -1,42 +1,126 @@
 """The one place that registers library functions with gin.
 
-Library code takes plain arguments (see DESIGN conventions); gin binds them from
-outside. Bind parameters in a ``.gin`` file or with ``--gin-param`` on the command
-line, e.g. ``run_demo.num_train = 48`` or ``run_demo.alpha = 4.0``.
+Library code takes plain arguments (``docs/conventions.md``, "configuration stays out
+of the algorithms"); gin binds them from outside. The configurables are:
+
+- ``run_experiment``: ``ivadjax.pipeline.run_experiment`` (task, seed, split sizes,
+  filter window, holdout, backbone, the gate's candidate settings...);
+- one per registered expert, named after it (``gmr``, ``visual_knn``,
+  ``stage_classifier``): the keyword arguments of its ``fit`` (for ``gmr``, those of
+  ``ivadjax.gmm.fit_skill_gmr``, e.g. ``gmr.num_components = 2``);
+- ``train_gate``: ``ivadjax.moe.train_gate`` (hidden size, layers, learning rate,
+  batch size, patience, onset weighting...).
+
+Configs live in ``experiments/`` (``experiments/moe/base.gin`` and the files that
+include it); bindings on the command line: ``--gin-param 'train_gate.hidden = 32'``.
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 from typing import Sequence
 
 import gin
 
-from ivadjax import _demo
-
-__all__ = ["run_demo", "parse", "default_config", "CONFIG_DIR"]
-
-CONFIG_DIR = os.path.join(os.path.dirname(__file__), "configs")
-
-run_demo = gin.external_configurable(_demo.run_demo, name="run_demo")
+__all__ = ["parse", "experiments_dir", "experiment", "run_experiment", "train_gate",
+           "expert_fits", "operative_config", "bound_task"]
 
 
-def default_config(name: str) -> str:
-    """Path of a config shipped with the package (``ivadjax/configs/NAME.gin``)."""
-    path = os.path.join(CONFIG_DIR, f"{name}.gin")
-    if not os.path.exists(path):
-        shipped = sorted(f[:-4] for f in os.listdir(CONFIG_DIR) if f.endswith(".gin"))
-        raise ValueError(f"no shipped config {name!r}; shipped: {shipped}")
-    return path
+def experiments_dir() -> str:
+    """The ``experiments/`` folder of the source checkout ivadjax runs from."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    for cand in (os.path.join(os.getcwd(), "experiments"),
+                 os.path.join(os.path.dirname(here), "experiments")):
+        if os.path.isdir(os.path.join(cand, "moe")):
+            return cand
+    raise ValueError("the experiments/ folder was not found: run ivadjax from a source "
+                     "checkout (pip install -e .), or pass config files by path")
+
+
+def _register():
+    from ivadjax import moe, pipeline
+
+    run = gin.external_configurable(pipeline.run_experiment, name="run_experiment")
+    gate = gin.external_configurable(moe.train_gate, name="train_gate")
+    fits = {n: gin.external_configurable(pipeline.get_expert(n).fit, name=n)
+            for n in pipeline.expert_names()}
+    return run, gate, fits
+
+
+run_experiment, train_gate, expert_fits = _register()
+
+
+def _accepted(name: str) -> set | None:
+    """Keyword arguments an expert's fit passes on (None: anything)."""
+    from ivadjax import pipeline
+
+    spec = pipeline.get_expert(name)
+    if not spec.accepts:
+        return None
+    names = set()
+    for fn in spec.accepts:
+        names |= {p.name for p in inspect.signature(fn).parameters.values()
+                  if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return names
+
+
+def _check_expert_bindings() -> None:
+    for name in expert_fits:
+        allowed = _accepted(name)
+        if allowed is None:
+            continue
+        try:
+            bound = gin.get_bindings(name)
+        except (ValueError, KeyError):
+            continue
+        wrong = sorted(set(bound) - allowed)
+        if wrong:
+            raise ValueError(f"bad gin configuration: {name} has no parameter(s) {wrong}; "
+                             f"it takes {sorted(allowed - {'key', 'context', 'splits'})}")
 
 
 def parse(files: Sequence[str], bindings: Sequence[str]) -> None:
-    """Parses gin files then bindings; errors become ``ValueError`` with gin's message."""
+    """Parses gin files then bindings; errors become ``ValueError`` naming the problem.
+
+    ``include`` lines resolve relative to the including file's folder and to
+    ``experiments/``.
+    """
     for f in files:
         if not os.path.isfile(f):
             raise ValueError(f"gin config file {f!r} does not exist")
     gin.clear_config()
+    for d in {os.path.dirname(os.path.abspath(f)) for f in files}:
+        gin.add_config_file_search_path(d)
+    try:
+        gin.add_config_file_search_path(experiments_dir())
+    except ValueError:
+        pass
     try:
         gin.parse_config_files_and_bindings(list(files), list(bindings))
-    except (ValueError, NameError, SyntaxError, TypeError, KeyError) as err:
+    except (ValueError, NameError, SyntaxError, TypeError, KeyError, IOError) as err:
         raise ValueError(f"bad gin configuration: {err}") from None
+    _check_expert_bindings()
+
+
+def bound_task() -> str:
+    """The task the parsed config runs (``run_experiment.task``, default its signature's)."""
+    try:
+        return gin.query_parameter("run_experiment.task")
+    except ValueError:
+        from ivadjax import pipeline
+
+        return inspect.signature(pipeline.run_experiment).parameters["task"].default
+
+
+def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
+    """Runs the configured experiment into ``out_dir``, inside the gin scope named after
+    its task (so ``pour/gmr.num_components = 10`` applies to the pouring task only)."""
+    with gin.config_scope(bound_task()):
+        return run_experiment(out_dir, overwrite=overwrite, fit_fns=expert_fits,
+                              train_gate=train_gate, **overrides)
+
+
+def operative_config() -> str:
+    """The operative gin config of what ran (saved beside every run)."""
+    return gin.operative_config_str()

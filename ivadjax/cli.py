@@ -1,9 +1,9 @@
-"""The ``ivadjax`` command line: ``demo``, ``eval``, ``bench``.
+"""The ``ivadjax`` command line: ``demo``, ``train``, ``eval``, ``inspect``, ``bench``.
 
-Every run reads its parameters from gin (the shipped default config, then the
-user's ``--gin`` files and ``--gin-param`` bindings) and saves the operative config
-beside its results. Errors in arguments or inputs print one line and exit with
-status 2, without a traceback.
+Every run reads its parameters from gin (an experiment config from ``experiments/``,
+then the user's ``--gin`` files and ``--gin-param`` bindings) and saves the operative
+config and its log beside its results. Errors in arguments or inputs print one line
+and exit with status 2, without a traceback.
 """
 
 from __future__ import annotations
@@ -23,25 +23,100 @@ def _add_gin(p: argparse.ArgumentParser) -> None:
                    help="gin binding such as 'run_demo.num_train = 48' (repeatable)")
 
 
-def _save_operative(out_dir: str) -> None:
-    import gin
+class _Log:
+    """Prints progress lines and keeps them for the run's ``log.txt``."""
 
-    with open(os.path.join(out_dir, "operative_config.gin"), "w") as f:
-        f.write(gin.operative_config_str())
+    def __init__(self):
+        self.lines: list = []
+
+    def __call__(self, msg: str) -> None:
+        print(msg, flush=True)
+        self.lines.append(str(msg))
+
+
+def _write_beside(run_dir: str, log: _Log) -> None:
+    from ivadjax import _config
+
+    with open(os.path.join(run_dir, "operative_config.gin"), "w") as f:
+        f.write(_config.operative_config())
+    with open(os.path.join(run_dir, "log.txt"), "w") as f:
+        f.write("\n".join(log.lines) + "\n")
+
+
+def _run_config(files, params, out: str, overwrite: bool) -> dict:
+    from ivadjax import _config
+
+    _config.parse(files, params)
+    log = _Log()
+    metrics = _config.experiment(out, overwrite=overwrite, log=log)
+    _write_beside(out, log)
+    return metrics
+
+
+def _seed_binding(seed):
+    return [f"run_experiment.seed = {seed}"] if seed is not None else []
 
 
 def _cmd_demo(args) -> int:
-    from ivadjax import _config
+    from ivadjax import _config, _demo
 
-    # --seed and --quick are gin bindings too, so that the saved operative config
-    # reproduces the run (and 'run_demo.seed = S' from a gin file works without them).
-    flags = ([f"run_demo.seed = {args.seed}"] if args.seed is not None else []) \
-        + (["run_demo.quick = True"] if args.quick else [])
-    _config.parse([_config.default_config("demo"), *args.gin], [*args.gin_param, *flags])
-    _config.run_demo(args.out)
-    _save_operative(args.out)
-    print(f"results written to {args.out}/ (metrics.json, table.md, plots/, detector/, "
-          "expert_outputs/, operative_config.gin)")
+    base = os.path.join(_config.experiments_dir(), "moe", "quick.gin" if args.quick else
+                        "base.gin")
+
+    def run_task(task, out):
+        # --seed and the task are gin bindings, so each run's operative config
+        # reproduces it.
+        params = [*args.gin_param, *_seed_binding(args.seed), f"run_experiment.task = '{task}'"]
+        return _run_config([base, *args.gin], params, out, args.overwrite)
+
+    _demo.run_demo(args.out, run_task, tasks=args.tasks, overwrite=args.overwrite)
+    print(f"results written to {args.out}/ (metrics.json, table.md; one run folder per task)")
+    return 0
+
+
+def _cmd_train(args) -> int:
+    out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
+    _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)], out,
+                args.overwrite)
+    print(f"run written to {out}/ (run.json, metrics.json, table.md, models/, plots/, "
+          "expert_outputs/, operative_config.gin, log.txt)")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    if args.target == "folder":
+        if not args.root:
+            raise ValueError("eval folder needs the folder: ivadjax eval folder ROOT --out DIR")
+        return _cmd_eval_folder(args)
+    return _cmd_eval_run(args)
+
+
+def _cmd_eval_run(args) -> int:
+    import jax
+
+    from ivadjax import pipeline, sim
+    from ivadjax.pipeline._runs import write_json
+
+    run = pipeline.load_run(args.target)
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    out = args.out or os.path.join(args.target, f"eval-seed{args.seed}")
+    if os.path.exists(out) and os.listdir(out) and not args.overwrite:
+        raise ValueError(f"{out!r} exists and is not empty; choose another --out or pass "
+                         "--overwrite")
+    task = sim.make_task(run.manifest["task"])
+    needs_frames = any(pipeline.get_expert(n).needs_frames for n in run.experts)
+    episodes = pipeline.simulate_splits(task, jax.random.key(args.seed),
+                                        {"eval": args.episodes}, render=needs_frames)["eval"]
+    res = pipeline.score_run(run, episodes)
+    metrics = pipeline.evaluate(res["preds"], episodes, window=run.manifest["window"])
+    os.makedirs(out, exist_ok=True)
+    write_json(os.path.join(out, "metrics.json"), metrics)
+    table = pipeline.table_markdown({run.manifest["task"]: metrics})
+    with open(os.path.join(out, "table.md"), "w") as f:
+        f.write(table)
+    print(table)
+    print(f"results written to {out}/")
     return 0
 
 
@@ -49,6 +124,9 @@ def _cmd_eval_folder(args) -> int:
     import json
 
     from ivadjax.eval import evaluate_image_folder
+
+    if args.out is None:
+        raise ValueError("eval folder needs --out DIR")
 
     weights = None if args.weights in ("none", "random") else args.weights
     metrics = evaluate_image_folder(args.root, args.out, backbone=args.backbone,
@@ -80,35 +158,60 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_inspect(args) -> int:
+    from ivadjax.io._inspect import topics_table
+
+    print(topics_table(args.path))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ivadjax", description="Anomaly detection for robot "
                                 "task executions: experts, fusion, evaluation.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="simulate tasks, fit the experts, evaluate, write results")
+    d = sub.add_parser("demo", help="the shipped MoE experiment for both simulated tasks")
     d.add_argument("--quick", action="store_true",
-                   help="fewer training and test episodes and a smaller backbone input")
+                   help="experiments/moe/quick.gin: a few minutes on a CPU")
     d.add_argument("--seed", type=int, default=None, help="seed (default: the config's, 0)")
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    d.add_argument("--tasks", nargs="+", default=["box_grasp", "pour"])
+    d.add_argument("--overwrite", action="store_true", help="replace earlier results")
     _add_gin(d)
     d.set_defaults(func=_cmd_demo)
 
-    e = sub.add_parser("eval", help="evaluate an expert on data")
-    esub = e.add_subparsers(dest="what", required=True)
-    f = esub.add_parser("folder", help="visual k-NN expert on an MVTec-AD style folder "
-                        "(train/good, test/<defect>, ground_truth/<defect>)")
-    f.add_argument("root")
-    f.add_argument("--out", required=True)
-    f.add_argument("--backbone", default="mobilenet_v2")
-    f.add_argument("--weights", default="imagenet",
+    t = sub.add_parser("train", help="run an experiment config into a run folder")
+    t.add_argument("config", help="a .gin file, e.g. experiments/moe/box_grasp.gin")
+    t.add_argument("--out", default=None, help="run folder (default runs/CONFIG_NAME)")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    _add_gin(t)
+    t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("eval", help="re-score a saved run on new episodes (ivadjax eval RUN), "
+                       "or the visual expert on an image folder (ivadjax eval folder ROOT)")
+    e.add_argument("target", help="a run folder, or the word 'folder'")
+    e.add_argument("root", nargs="?", default=None, help="with 'folder': an MVTec-AD style "
+                   "folder (train/good, test/<defect>, ground_truth/<defect>)")
+    e.add_argument("--out", default=None)
+    e.add_argument("--episodes", type=int, default=100,
+                   help="new simulated episodes of the run's task (default 100)")
+    e.add_argument("--seed", type=int, default=1, help="seed of the new episodes (default 1)")
+    e.add_argument("--overwrite", action="store_true")
+    e.add_argument("--backbone", default="mobilenet_v2")
+    e.add_argument("--weights", default="imagenet",
                    help="'imagenet', a .pth/.safetensors path, or 'none' (random init)")
-    f.add_argument("--k", type=int, default=10)
-    f.add_argument("--top-images", type=int, default=10)
-    f.add_argument("--refine", type=int, default=3)
-    f.add_argument("--mode", default="two_stage", choices=["two_stage", "patchcore"])
-    f.add_argument("--coreset-ratio", type=float, default=None)
-    f.add_argument("--seed", type=int, default=0)
-    f.set_defaults(func=_cmd_eval_folder)
+    e.add_argument("--k", type=int, default=10)
+    e.add_argument("--top-images", type=int, default=10)
+    e.add_argument("--refine", type=int, default=3)
+    e.add_argument("--mode", default="two_stage", choices=["two_stage", "patchcore"])
+    e.add_argument("--coreset-ratio", type=float, default=None)
+    e.set_defaults(func=_cmd_eval)
+
+    i = sub.add_parser("inspect", help="list the topics of an MCAP file or rosbag2 folder "
+                       "(schema, encoding, message count)")
+    i.add_argument("path", help="an .mcap file or a rosbag2 folder with metadata.yaml")
+    i.set_defaults(func=_cmd_inspect)
 
     b = sub.add_parser("bench", help="run a benchmark script from benchmarks/")
     b.add_argument("name")

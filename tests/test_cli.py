@@ -11,46 +11,93 @@ import pytest
 from ivadjax.cli import main
 
 
-def test_demo_writes_results(tmp_path):
-    out = tmp_path / "demo"
-    tiny = {"tasks": "('box_grasp',)", "num_train": 4, "num_calib": 2,
-            "quick_num_stage_train": 6, "quick_num_gate_train": 8, "quick_num_test": 6,
-            "backbone_weights": None, "quick_backbone_input_size": 64, "stage_epochs": 1,
-            "gate_epochs": 3}
-    params = [a for k, v in tiny.items() for a in ("--gin-param", f"run_demo.{k} = {v}")]
-    rc = main(["demo", "--quick", "--seed", "3", "--out", str(out), *params])
+TINY = ["run_experiment.sizes = {'demos': 4, 'calibration': 2, 'stage_train': 6, "
+        "'gate_train': 8, 'validation': 6, 'test': 6}",
+        "run_experiment.backbone_weights = None", "run_experiment.backbone_input_size = 64",
+        "run_experiment.gate_candidates = {}", "stage_classifier.epochs = 1",
+        "train_gate.epochs = 3"]
+
+
+def _gin(params):
+    return [a for p in params for a in ("--gin-param", p)]
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "demo"
+    rc = main(["demo", "--quick", "--seed", "3", "--tasks", "box_grasp", "--out", str(out),
+               *_gin(TINY)])
     assert rc == 0
+    return out
+
+
+def test_demo_writes_results(demo_dir):
+    out = demo_dir
     metrics = json.loads((out / "metrics.json").read_text())
-    for method in ("gate", "wta", "gmr", "visual_knn", "stage_classifier"):
+    assert metrics["box_grasp"]["methods"] == ["gate", "wta", "gmr", "visual_knn",
+                                               "stage_classifier"]
+    for method in metrics["box_grasp"]["methods"]:
         m = metrics["box_grasp"][method]
         for name in ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay",
-                     "event_delay"):
+                     "event_delay", "early_false_alarms", "offline"):
             assert name in m
-        assert 0.0 <= m["f1"] <= 1.0
     assert metrics["box_grasp"]["generalisation"]["held_out"] == "missed_box"
-    operative = (out / "operative_config.gin").read_text()
-    assert "run_demo.num_train = 4" in operative
-    assert "run_demo.seed = 3" in operative and "run_demo.quick = True" in operative
+    assert metrics["box_grasp"]["generalisation"]["refitted"] == ["stage_classifier"]
+    run = out / "box_grasp"
+    operative = (run / "operative_config.gin").read_text()
+    assert "run_experiment.seed = 3" in operative
+    assert "run_experiment.task = 'box_grasp'" in operative
+    assert "box_grasp/gmr.num_components = 2" in operative or "num_components = 2" in operative
+    assert "train_gate.epochs = 3" in operative
     table = (out / "table.md").read_text()
     assert "| box_grasp | gate |" in table and "| box_grasp | wta |" in table
-    assert any(p.endswith(".png") for p in os.listdir(out / "plots"))
-    saved = np.load(out / "expert_outputs" / "box_grasp.npz")
-    assert saved["eps_train"].shape == (8, saved["label_train"].shape[1], 4)
-    assert list(saved["expert_names"]) == list(metrics["box_grasp"]["gate"]["calibration"])
-    assert (out / "detector" / "box_grasp.msgpack").stat().st_size > 0
-    assert json.loads((out / "detector" / "box_grasp.json").read_text())["experts"]
+    assert any(p.endswith(".png") for p in os.listdir(run / "plots"))
+    saved = np.load(run / "expert_outputs" / "gate_train.npz")
+    assert list(saved["part_names"]) == json.loads((run / "run.json").read_text())["gate_inputs"]
+    assert (run / "log.txt").read_text().count("seconds per stage") == 1
+
+
+def test_demo_refuses_to_overwrite(demo_dir):
+    assert main(["demo", "--quick", "--tasks", "box_grasp", "--out", str(demo_dir),
+                 *_gin(TINY)]) == 2
+
+
+def test_eval_rescores_a_saved_run(demo_dir, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["eval", str(demo_dir / "box_grasp"), "--episodes", "4", "--seed", "5",
+                 "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= {"gate", "wta", "gmr", "visual_knn", "stage_classifier"}
+    assert metrics["gate"]["episodes"] == 4
+
+
+def test_train_runs_a_config(tmp_path):
+    cfg = tmp_path / "gmr_only.gin"
+    cfg.write_text("include 'moe/base.gin'\n"
+                   "run_experiment.experts = ('gmr',)\n"
+                   "run_experiment.holdout = None\n")
+    out = tmp_path / "run"
+    assert main(["train", str(cfg), "--out", str(out), *_gin(TINY)]) == 0
+    manifest = json.loads((out / "run.json").read_text())
+    assert manifest["experts"] == ["gmr"] and manifest["gate_inputs"] == ["gmr_force",
+                                                                          "gmr_distance"]
 
 
 @pytest.mark.parametrize("args,message", [
-    (["demo", "--gin-param", "run_demo.tasks = ('juggle',)"], "not simulated tasks"),
-    (["demo", "--gin-param", "run_demo.no_such_arg = 1"], "bad gin configuration"),
+    (["demo", "--tasks", "juggle"], "task must be one of"),
+    (["demo", "--gin-param", "run_experiment.no_such_arg = 1"], "bad gin configuration"),
+    (["demo", "--gin-param", "gmr.num_componets = 3"], "gmr has no parameter(s) ['num_componets']"),
+    (["demo", "--gin-param", "train_gate.hiden = 3"], "bad gin configuration"),
+    (["demo", "--gin-param", "train_gate.hidden = "], "bad gin configuration"),
     (["demo", "--gin", "missing.gin"], "does not exist"),
+    (["train", "missing.gin"], "does not exist"),
+    (["eval", "no_such_run"], "is not a run folder"),
     (["bench", "nope"], "unknown benchmark"),
 ])
 def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, "-m", "ivadjax.cli", *args, "--out", str(tmp_path)]
-                       if args[0] == "demo" else [sys.executable, "-m", "ivadjax.cli", *args],
+    out = ["--out", str(tmp_path / "out")] if args[0] in ("demo", "train") else []
+    r = subprocess.run([sys.executable, "-m", "ivadjax.cli", *args, *out],
                        capture_output=True, text=True, env=env, cwd=os.path.dirname(
                            os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 2

@@ -18,15 +18,16 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "ivadjax"
 # strictly lower rank (or stay inside its own part). Parts not listed fail the test,
 # so that a new sub-package is placed here on purpose.
 LAYERS = {
+    "__init__": -1,  # the top-level package: its version only, it imports nothing
     "_types": 0,
     "_checks": 1, "_confidence": 1,
     "deploy": 1,  # numpy only: it must run where jax is not installed
     "gmm": 2, "knn": 2, "models": 2, "sim": 2, "io": 2,
-    "eval": 3, "calib": 3,
-    "moe": 4, "export": 4,
-    "pipeline": 5,
-    "_demo": 6, "_config": 7, "cli": 8,
-    "__init__": 9,
+    "calib": 3,
+    "eval": 4, "moe": 4,
+    "export": 5,
+    "pipeline": 6,
+    "_demo": 7, "_config": 8, "cli": 9,
 }
 
 
@@ -114,5 +115,6 @@ def test_arrows_run_one_way(graph):
 
 
 def test_leaves_import_nothing_above_them(graph):
+    assert graph["ivadjax"] == set()
     assert graph["ivadjax._types"] == set()
     assert graph["ivadjax._checks"] <= {"ivadjax._types"}

@@ -201,6 +201,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     test = splits["test"]
     fused = fuse(scores["test"], test, gate)
     metrics = E.evaluate(fused["preds"], test, window=window)
+    metrics["methods"] = list(fused["preds"])
     metrics["gate"]["selection"] = selection
     metrics["gate"]["train_history"] = {
         "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}

@@ -17,6 +17,10 @@ from __future__ import annotations
 
 from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
+import jax.numpy as jnp
+
+from ivadjax import gmm, moe
+from ivadjax._confidence import confidence
 from ivadjax._types import ExpertOutput
 
 __all__ = ["ExpertSpec", "ExpertScores", "Context", "register_expert", "expert_names",
@@ -79,6 +83,8 @@ class ExpertSpec(NamedTuple):
             expert's own output with every threshold multiplied by ``scale`` (for the
             delay / false-alarm trade-off), or ``None`` for an expert whose decision
             is not a threshold on ``eps`` (it then keeps its output).
+        accepts: the library functions whose keyword arguments ``fit`` passes on
+            (unknown gin bindings are refused before a run starts); empty: anything.
     """
 
     name: str
@@ -87,15 +93,12 @@ class ExpertSpec(NamedTuple):
     needs_frames: bool = False
     splits: tuple = ()
     rescale: Optional[Callable] = None
+    accepts: tuple = ()
 
 
 def rescaled_output(out: ExpertOutput, alpha, scale: float) -> ExpertOutput:
     """``out`` with its threshold multiplied by ``scale``: ``eps / scale`` against 1,
     and the eq. 5 confidence of slope ``alpha`` (broadcastable to the fields)."""
-    import jax.numpy as jnp
-
-    from ivadjax._confidence import confidence
-
     eps = jnp.asarray(out.eps) / scale
     return ExpertOutput(score=out.score, eps=eps, pred=eps > 1.0, conf=confidence(eps, alpha))
 
@@ -113,7 +116,6 @@ def task_features(task: str, features: Optional[Mapping] = None) -> Mapping:
 
 
 def _fit_gmr(splits, *, key, context: Context, **params):
-    from ivadjax import gmm
 
     spec = context.features
     return gmm.fit_skill_gmr(splits["demos"], inputs=spec["inputs"],
@@ -121,16 +123,12 @@ def _fit_gmr(splits, *, key, context: Context, **params):
 
 
 def _score_gmr(model, episodes, *, context: Context) -> ExpertScores:
-    from ivadjax import gmm
 
     fused, per = gmm.skill_gmr_detect_all(model, episodes)
     return ExpertScores(output=fused, parts={f"gmr_{m}": o for m, o in per.items()})
 
 
 def _rescale_gmr(model, scores: ExpertScores, episodes, context: Context, scale: float):
-    import jax.numpy as jnp
-
-    from ivadjax import gmm
 
     alpha = jnp.asarray(model.detectors.alpha)[jnp.asarray(episodes.skill)]  # [B, T]
     parts = [rescaled_output(o, alpha, scale) for o in scores.parts.values()]
@@ -138,14 +136,12 @@ def _rescale_gmr(model, scores: ExpertScores, episodes, context: Context, scale:
 
 
 def _fit_visual_knn(splits, *, key, context: Context, **params):
-    from ivadjax import moe
 
     del key  # the bank and its threshold are deterministic
     return moe.fit_visual_knn(splits["demos"], splits["calibration"], context.backbone, **params)
 
 
 def _score_visual_knn(model, episodes, *, context: Context) -> ExpertScores:
-    from ivadjax import moe
 
     out = moe.visual_knn_detect(model, context.backbone, episodes)
     return ExpertScores(output=out, parts={"visual_knn": out})
@@ -156,13 +152,11 @@ def _rescale_visual_knn(model, scores: ExpertScores, episodes, context: Context,
 
 
 def _fit_stage(splits, *, key, context: Context, **params):
-    from ivadjax import moe
 
     return moe.fit_stage_expert(splits["stage_train"], key=key, **params)
 
 
 def _score_stage(model, episodes, *, context: Context) -> ExpertScores:
-    from ivadjax import moe
 
     out = moe.stage_expert_detect(model, episodes)
     return ExpertScores(output=out, parts={"stage_classifier": out})
@@ -217,8 +211,10 @@ def check_experts(names: Sequence[str]) -> tuple:
 
 
 register_expert(ExpertSpec("gmr", _fit_gmr, _score_gmr, splits=("demos",),
-                           rescale=_rescale_gmr))
+                           rescale=_rescale_gmr,
+                           accepts=(gmm.fit_skill_gmr, gmm.fit_gmr_detector, gmm.fit_gmm)))
 register_expert(ExpertSpec("visual_knn", _fit_visual_knn, _score_visual_knn, needs_frames=True,
-                           splits=("demos", "calibration"), rescale=_rescale_visual_knn))
+                           splits=("demos", "calibration"), rescale=_rescale_visual_knn,
+                           accepts=(moe.fit_visual_knn,)))
 register_expert(ExpertSpec("stage_classifier", _fit_stage, _score_stage, needs_frames=True,
-                           splits=("stage_train",)))
+                           splits=("stage_train",), accepts=(moe.fit_stage_expert,)))
