@@ -1,4 +1,5 @@
-"""Tests of ivadjax.sim: tasks, DMPs, labels, determinism, backends, frames, plots.
+"""Tests of ivadjax.sim: tasks and their registry, DMPs, labels, determinism, backends,
+frames, plots.
 
 Simulations are short and few; the compiled helpers are shared through module-scoped
 fixtures. Run with ``JAX_PLATFORMS=cpu MUJOCO_GL=egl``.
@@ -15,7 +16,7 @@ pytest.importorskip("mujoco")
 import jax.numpy as jnp  # noqa: E402
 
 from ivadjax import sim  # noqa: E402
-from ivadjax.sim import _box_grasp, _pour  # noqa: E402
+from ivadjax.sim import _pour, _registry  # noqa: E402
 
 BOX_KINDS = ("none", "missed_box", "locked_slide", "push_free", "pull_contact")
 POUR_KINDS = ("none", "spill_overshoot", "spill_push", "empty")
@@ -76,6 +77,132 @@ def test_make_task_errors_list_choices():
         sim.make_task("pour", camera="top")
     task = sim.make_task("box_grasp", image_size=96, randomize=0.5)
     assert task.image_size == 96 and task.randomize == 0.5
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    """A private copy of the task registry, restored after the test."""
+    monkeypatch.setattr(_registry, "_REGISTRY", dict(_registry._REGISTRY))
+    return _registry._REGISTRY
+
+
+def test_register_task_variant(registry):
+    assert {"register_task", "TaskSpec"} <= set(sim.__all__)
+    base = sim.make_task("box_grasp")
+    assert isinstance(base.spec, sim.TaskSpec)
+    spec = base.spec._replace(skill_durations=[2.0, 1.6, 1.0, 1.6])  # a list is stored as a tuple
+    sim.register_task("box_grasp_slow", spec)
+    assert set(sim.task_names()) == {"box_grasp", "box_grasp_slow", "pour"}
+    slow = sim.make_task("box_grasp_slow", image_size=32)
+    assert slow.skill_durations == (2.0, 1.6, 1.0, 1.6) and slow.num_frames == 100 + 80 + 50 + 80
+    assert slow.anomaly_names == base.anomaly_names and slow != base and hash(slow) != hash(base)
+    with pytest.raises(ValueError, match="overwrite=True"):
+        sim.register_task("box_grasp_slow", spec)
+    sim.register_task("box_grasp_slow", base.spec, overwrite=True)
+    assert sim.make_task("box_grasp_slow").num_frames == base.num_frames
+    assert slow.num_frames == 310  # a task made before the overwrite keeps its spec
+
+
+@pytest.mark.slow
+def test_registered_copy_reproduces_the_task(registry, box_task):
+    # Another name and MJX chunk limit, the same behaviour: the same plans for the same keys.
+    from ivadjax.sim import _rollout
+
+    sim.register_task("box_copy", box_task.spec._replace(max_chunk=64))
+    copy = sim.make_task("box_copy")
+    assert copy != box_task and copy.num_frames == box_task.num_frames
+    n = 64  # the native chunk size, so that the box task's compiled planner is reused
+    keys = _rollout._stack_keys(jax.random.PRNGKey(4), n)
+    args = (keys, keys, jnp.arange(n) % 5, jnp.arange(n) % 3 > 0)
+    ours, _ = _rollout._plan_fn(copy)(*args)
+    theirs, _ = _rollout._plan_fn(box_task)(*args)
+    for name, a, b in zip(ours._fields, ours, theirs):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=name)
+
+
+def _sim_imports(module: str) -> set:
+    """ivadjax modules that ``ivadjax/sim/<module>.py`` imports (any import statement)."""
+    import ast
+    import pathlib
+
+    tree = ast.parse((pathlib.Path(sim.__file__).parent / f"{module}.py").read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.startswith("ivadjax")}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ivadjax"):
+            if node.module == "ivadjax.sim":
+                out |= {f"ivadjax.sim.{a.name}" for a in node.names}
+            else:
+                out.add(node.module)
+    return out
+
+
+def test_task_modules_import_one_way():
+    assert _sim_imports("_spec") == set()
+    assert _sim_imports("_kit") <= {"ivadjax.sim._dmp", "ivadjax.sim._model"}
+    for task in ("_box_grasp", "_pour"):
+        assert _sim_imports(task) <= {"ivadjax.sim._spec", "ivadjax.sim._kit", "ivadjax.sim._dmp"}, task
+    assert {"ivadjax.sim._box_grasp", "ivadjax.sim._pour"} <= _sim_imports("_registry")
+    assert "ivadjax.sim._registry" not in _sim_imports("_rollout")
+
+
+def test_numpy_integers_accepted(box_task):
+    task = sim.make_task("box_grasp", image_size=np.int64(32), frame_every=np.int32(10), substeps=np.int64(5))
+    assert task == sim.make_task("box_grasp", image_size=32, frame_every=10)
+    assert type(task.image_size) is int and type(task.frame_every) is int and type(task.substeps) is int
+    key = jax.random.PRNGKey(5)
+    a = sim.rollout(box_task, key, np.int64(3), backend="native", chunk_size=np.int32(64), nthread=np.int64(1))
+    b = sim.rollout(box_task, key, 3, backend="native")
+    np.testing.assert_array_equal(np.asarray(a.features), np.asarray(b.features))
+    np.testing.assert_array_equal(np.asarray(a.label), np.asarray(b.label))
+
+
+def _bad_calls():
+    key = jax.random.PRNGKey(0)
+    box = lambda: sim.make_task("box_grasp")
+    spec = lambda: sim.make_task("box_grasp").spec
+    cases = {
+        "key-int": ("key", lambda: sim.rollout(box(), 0, 2)),
+        "key-shape": ("key", lambda: sim.rollout(box(), jnp.zeros(3, jnp.uint32), 2)),
+        "key-batch": ("key", lambda: sim.rollout(box(), jax.random.split(jax.random.key(0), 2), 2)),
+        "episodes-float": ("num_episodes", lambda: sim.rollout(box(), key, 2.0)),
+        "episodes-bool": ("num_episodes", lambda: sim.rollout(box(), key, True)),
+        "episodes-negative": ("num_episodes", lambda: sim.rollout(box(), key, np.int64(-1))),
+        "anomaly-unknown": ("missed_box.*spill_push", lambda: sim.rollout(box(), key, 2, anomalies=("spill_push",))),
+        "anomaly-empty": ("anomalies", lambda: sim.rollout(box(), key, 2, anomalies=())),
+        "anomaly-not-names": ("anomalies", lambda: sim.rollout(box(), key, 2, anomalies=3)),
+        "chunk_size": ("chunk_size", lambda: sim.rollout(box(), key, 2, chunk_size=1.5)),
+        "nthread": ("nthread", lambda: sim.rollout(box(), key, 2, nthread=0)),
+        "backend": ("backend.*native", lambda: sim.rollout(box(), key, 2, backend="warp")),
+        "task-unknown": ("task name.*pour", lambda: sim.make_task("pouring")),
+        "override-unknown": ("setting.*image_size", lambda: sim.make_task("box_grasp", imagesize=32)),
+        "override-spec": ("setting", lambda: sim.make_task("box_grasp", spec=None)),
+        "override-small": ("image_size", lambda: sim.make_task("box_grasp", image_size=8)),
+        "override-float": ("image_size", lambda: sim.make_task("box_grasp", image_size=32.0)),
+        "override-zero": ("frame_every", lambda: sim.make_task("box_grasp", frame_every=0)),
+        "override-negative": ("randomize", lambda: sim.make_task("pour", randomize=-0.1)),
+        "override-scale": ("anomaly_scale", lambda: sim.make_task("pour", anomaly_scale=0)),
+        "override-type": ("control_dt", lambda: sim.make_task("pour", control_dt="fast")),
+        "override-durations": ("skill_durations", lambda: sim.make_task("pour", skill_durations=(1.2, 1.2, 1.4, 0.05))),
+        "register-duplicate": ("already registered", lambda: sim.register_task("box_grasp", spec())),
+        "register-name": ("name", lambda: sim.register_task("", spec())),
+        "register-spec": ("spec", lambda: sim.register_task("mine", "box_grasp")),
+        "register-lengths": ("noise_std", lambda: sim.register_task("mine", spec()._replace(noise_std=(0.1,)))),
+        "register-taxonomy": ("anomaly_taxonomy", lambda: sim.register_task(
+            "mine", spec()._replace(anomaly_taxonomy=("none", "logical", "spatial", "semantic", "semantic")))),
+        "register-none": ("none", lambda: sim.register_task("mine", spec()._replace(
+            anomaly_names=spec().anomaly_names[::-1]))),
+        "register-callable": ("plan", lambda: sim.register_task("mine", spec()._replace(plan=None))),
+    }
+    return [pytest.param(match, call, id=name) for name, (match, call) in cases.items()]
+
+
+@pytest.mark.parametrize("match, call", _bad_calls())
+def test_bad_arguments_raise_value_error(registry, match, call):
+    with pytest.raises(ValueError, match=match):
+        call()
+    assert set(registry) == {"box_grasp", "pour"}  # a rejected spec is not registered
 
 
 # ---- DMP (eqs. 6-8) --------------------------------------------------------------------
@@ -279,7 +406,7 @@ def test_mjx_and_native_backends_agree(box_task):
 def test_pour_episodes_and_labels(pour_eps):
     ep = pour_eps
     T = ep.num_steps
-    assert ep.features.shape == (4, T, len(_pour.FEATURES))
+    assert ep.features.shape == (4, T, len(_pour.SPEC.feature_names))
     assert np.isfinite(np.asarray(ep.features)).all()
     lab, onset = np.asarray(ep.label), np.asarray(ep.onset)
     normal = _by_kind(ep, "none")[0]

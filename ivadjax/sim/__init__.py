@@ -8,6 +8,27 @@ Example::
     task = sim.make_task("box_grasp")
     episodes = sim.rollout(task, jax.random.key(0), 64)  # default anomaly mix
     pushes = sim.rollout(task, jax.random.key(1), 16, anomalies=("push_free",))
+
+Module map (arrows point the way imports go; nothing imports back up):
+
+* ``_spec.py``: :class:`TaskSpec` (a task's behaviour), :class:`Task` (its settings),
+  ``TAXONOMY``. The leaf: imports nothing from the package.
+* ``_model.py``: MuJoCo model files and the ``Plan`` / ``Signals`` pytrees passed
+  between a task's planner and a physics backend.
+* ``_dmp.py``: Dynamical Movement Primitives (fit, integrate, phase).
+* ``_kit.py``: the task kit, the pieces every task shares (demonstrations, random
+  ranges, the DMP skill loop, force windows, model randomisation, id look-ups,
+  segmentation classes) -> ``_dmp``, ``_model``.
+* ``_box_grasp.py``, ``_pour.py``: one task each, ``SPEC = TaskSpec(...)`` with only
+  what makes that task itself -> ``_kit``, ``_spec``.
+* ``_registry.py``: ``make_task``, ``task_names``, ``register_task`` -> the task
+  modules, ``_spec``, ``_model``.
+* ``_labels.py``: ground-truth labels from nominal twins.
+* ``_native_backend.py``, ``_mjx_backend.py``: physics (``mujoco.rollout``, MJX) ->
+  ``_model``.
+* ``_render.py``: camera frames and segmentation -> ``_model``.
+* ``_rollout.py``: ``rollout``, the batched pipeline -> ``_spec``, ``_dmp``, ``_labels``,
+  ``_model``, the backends, ``_render``.
 """
 
 import os
@@ -18,8 +39,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ivadjax.sim._dmp import DMP, DMPTrajectory, dmp_phase, fit_dmp, integrate_dmp  # noqa: E402
 from ivadjax.sim._labels import twin_labels  # noqa: E402
+from ivadjax.sim._registry import make_task, register_task, task_names  # noqa: E402
 from ivadjax.sim._rollout import BACKENDS, phase_and_skill, rollout  # noqa: E402
-from ivadjax.sim._tasks import TAXONOMY, Task, make_task, task_names  # noqa: E402
+from ivadjax.sim._spec import TAXONOMY, Task, TaskSpec  # noqa: E402
 
 __all__ = [
     "BACKENDS",
@@ -27,11 +49,13 @@ __all__ = [
     "DMPTrajectory",
     "TAXONOMY",
     "Task",
+    "TaskSpec",
     "dmp_phase",
     "fit_dmp",
     "integrate_dmp",
     "make_task",
     "phase_and_skill",
+    "register_task",
     "rollout",
     "task_names",
     "twin_labels",

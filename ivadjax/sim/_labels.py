@@ -16,7 +16,7 @@ is caused by the anomaly. The rule, per frame ``t`` of an anomalous episode:
 * ``label[t] = first <= t <= last``; all False if nothing differs (the anomaly had no
   effect) and for normal episodes.
 
-The tolerances are per task (``TRUTH_TOL`` in the task modules, scaled by
+The tolerances are per task (``TaskSpec.truth_tol`` in the task modules, scaled by
 ``task.label_tolerance``), a few times the sensor noise: 4 mm, 0.03 rad, 3 mm of spring
 travel, 1.5 N of force, 2 liquid spheres.
 """

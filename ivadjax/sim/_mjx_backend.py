@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from ivadjax.sim._common import Plan, Signals, body_id, load_model
+from ivadjax.sim._model import Plan, Signals, body_id, load_model
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,6 +1,6 @@
 """Native MuJoCo backend: ``mujoco.rollout`` over per-job models, on CPU threads.
 
-The same open-loop :class:`~ivadjax.sim._common.Plan` as the MJX backend drives the
+The same open-loop :class:`~ivadjax.sim._model.Plan` as the MJX backend drives the
 C simulator: actuator targets, external body forces and mocap positions are passed as
 the rollout's per-step "control" (``mjSTATE_CTRL | mjSTATE_XFRC_APPLIED |
 mjSTATE_MOCAP_POS``), the randomised model fields are written into one ``MjModel``
@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from ivadjax.sim._common import Signals, apply_plan_to_model, body_id, load_model
+from ivadjax.sim._model import Signals, apply_plan_to_model, body_id, load_model
 
 _SPEC = (
     mujoco.mjtState.mjSTATE_CTRL.value

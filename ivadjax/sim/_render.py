@@ -13,7 +13,7 @@ import functools
 import mujoco
 import numpy as np
 
-from ivadjax.sim._common import load_model
+from ivadjax.sim._model import load_model, model_path
 
 __all__ = ["render_frames"]
 
@@ -35,12 +35,6 @@ def _renderer(xml: str, size: int):
     # Release the OpenGL context before interpreter teardown unloads the GL bindings.
     atexit.register(renderer.close)
     return model, renderer, mujoco.MjData(model)
-
-
-def model_path(xml: str) -> str:
-    import os
-
-    return os.path.join(os.path.dirname(__file__), "assets", xml)
 
 
 def render_frames(task, qpos: np.ndarray, mocap_pos: np.ndarray, *, segmentation: bool = False):

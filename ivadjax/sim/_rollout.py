@@ -24,11 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ivadjax._checks import check_choice, check_key, check_positive_int
 from ivadjax._types import Episodes
 from ivadjax.sim import _labels
-from ivadjax.sim._common import Signals
 from ivadjax.sim._dmp import dmp_phase, fit_dmp
-from ivadjax.sim._tasks import Task
+from ivadjax.sim._model import Signals
+from ivadjax.sim._spec import Task
 
 __all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill"]
 
@@ -89,7 +90,7 @@ def _finish_fn(task: Task):
     spec = task.spec
     tol = jnp.asarray(spec.truth_tol, jnp.float32) * task.label_tolerance
     persistent = jnp.asarray(spec.persistent)
-    std = spec.noise_std(task)
+    std = task.sensor_noise * jnp.asarray(spec.noise_std, jnp.float32)
 
     def one(features, truth, onset, twin_truth, kind, noise_key):
         label = _labels.twin_labels(truth, twin_truth, tol, onset, persistent[kind])
@@ -118,8 +119,7 @@ def _chunks(job_start: np.ndarray, size: int) -> list:
 
 
 def _resolve_backend(backend: str) -> str:
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; valid backends: {list(BACKENDS)}")
+    check_choice("backend", backend, BACKENDS)
     if backend == "auto":
         return "native" if jax.default_backend() == "cpu" else "mjx"
     return backend
@@ -134,12 +134,13 @@ def _assign_kinds(task: Task, key, num_episodes: int, anomalies) -> np.ndarray:
     else:
         if isinstance(anomalies, str):
             anomalies = (anomalies,)
+        if not hasattr(anomalies, "__iter__"):
+            raise ValueError(f"anomalies must be a sequence of names from {list(names)}, got {anomalies!r}")
         anomalies = tuple(anomalies)
         if not anomalies:
             raise ValueError(f"anomalies must name at least one of {list(names)}, got ()")
         for a in anomalies:
-            if a not in names:
-                raise ValueError(f"unknown anomaly {a!r} for task {task.name!r}; valid: {list(names)}")
+            check_choice(f"anomalies (of task {task.name!r})", a, names)
         idx = [names.index(a) for a in anomalies]
         kinds = [idx[i % len(idx)] for i in range(num_episodes)]
     perm = np.asarray(jax.random.permutation(key, num_episodes))
@@ -217,14 +218,12 @@ def rollout(
     """
     if not isinstance(task, Task):
         raise ValueError(f"task must be a Task from make_task, got {type(task).__name__}")
-    if isinstance(num_episodes, bool) or not isinstance(num_episodes, (int, np.integer)) or num_episodes < 1:
-        raise ValueError(f"num_episodes must be a positive int, got {num_episodes!r}")
-    num_episodes = int(num_episodes)
-    if chunk_size is not None and (not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1):
-        raise ValueError(f"chunk_size must be a positive int or None, got {chunk_size!r}")
-    key = jnp.asarray(key)
-    if not (jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or (key.shape == (2,) and key.dtype == jnp.uint32)):
-        raise ValueError(f"key must be a jax.random key, got dtype {key.dtype} shape {key.shape}")
+    num_episodes = check_positive_int("num_episodes", num_episodes)
+    if chunk_size is not None:
+        chunk_size = check_positive_int("chunk_size", chunk_size)
+    if nthread is not None:
+        nthread = check_positive_int("nthread", nthread)
+    key = jnp.asarray(check_key("key", key))
     backend = _resolve_backend(backend)
     render = render or segmentation
     spec = task.spec
@@ -246,7 +245,7 @@ def rollout(
     if backend == "native":
         from ivadjax.sim import _native_backend as nb
 
-        nthread = nb.default_threads() if nthread is None else int(nthread)
+        nthread = nb.default_threads() if nthread is None else nthread
         # One chunk size per task keeps every jitted helper at one compiled shape.
         C = chunk_size or min(_NATIVE_CHUNK, nb.chunk_size(task, nthread))
     else:

@@ -1,9 +1,12 @@
-"""Pytrees shared by the planners and the physics backends.
+"""The MuJoCo side shared by planners, backends and the renderer.
 
-A *job* is one simulated execution: an episode, or the nominal twin of an anomalous
-episode. A planner turns the episode's randomisation and anomaly into a :class:`Plan`
-(everything a backend needs, open loop); a backend turns plans into :class:`Signals`
-recorded once per control frame.
+Holds the packaged MJCF models (:func:`load_model`, :func:`model_path`), their
+nominal values (:func:`model_defaults`), and the two pytrees that pass between a
+task's planner and a physics backend. A *job* is one simulated execution: an
+episode, or the nominal twin of an anomalous episode. A planner turns the episode's
+randomisation and anomaly into a :class:`Plan` (everything a backend needs, open
+loop); a backend turns plans into :class:`Signals` recorded once per control frame.
+Imports nothing from ``ivadjax``.
 """
 
 from __future__ import annotations
@@ -58,10 +61,15 @@ class Signals(NamedTuple):
     sensordata: jax.Array  # [T, nsensordata]
 
 
+def model_path(xml: str) -> str:
+    """Path of an MJCF file: a name in ``ivadjax/sim/assets/``, or a path (kept as is)."""
+    return os.path.join(_ASSETS, xml)
+
+
 @functools.lru_cache(maxsize=None)
 def load_model(xml: str) -> mujoco.MjModel:
-    """The compiled MjModel of a packaged MJCF file (cached; treat as read-only)."""
-    return mujoco.MjModel.from_xml_path(os.path.join(_ASSETS, xml))
+    """The compiled MjModel of an MJCF file (see :func:`model_path`; cached, read-only)."""
+    return mujoco.MjModel.from_xml_path(model_path(xml))
 
 
 def model_defaults(model: mujoco.MjModel) -> dict:
@@ -76,6 +84,7 @@ def model_defaults(model: mujoco.MjModel) -> dict:
 
 
 def body_id(model: mujoco.MjModel, name: str) -> int:
+    """Id of the body ``name`` (-1 if the model has none)."""
     return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name))
 
 
