@@ -1,5 +1,8 @@
 """One minibatch trainer for every learned part (the gate, the stage classifier).
 
+It sits below the experts and the fusion in the import graph (it imports only
+``_checks``) so that ``ivadjax.moe`` trains with it; ``ivadjax.pipeline`` re-exports it.
+
 An epoch is one compiled ``lax.scan`` over shuffled minibatches of training
 examples with AdamW (``optax.inject_hyperparams``, so that the learning rate and the
 weight decay are values in the optimiser state, not constants of the program: a
@@ -59,6 +62,8 @@ class TrainState(NamedTuple):
         since: ``[]`` int32 epochs since the best one.
         stopped: ``[]`` bool, patience ran out (later epochs change nothing kept).
         epoch: ``[]`` int32 epochs done.
+        hyper: fixed per-run values the loss reads (e.g. a loss weight); a pytree,
+            swept like the learning rate when vmapped.
     """
 
     params: Any
@@ -69,6 +74,7 @@ class TrainState(NamedTuple):
     since: jax.Array
     stopped: jax.Array
     epoch: jax.Array
+    hyper: Any = None
 
 
 def make_optimizer(learning_rate, weight_decay, decay_mask: Optional[Callable] = None):
@@ -83,13 +89,17 @@ def make_optimizer(learning_rate, weight_decay, decay_mask: Optional[Callable] =
         learning_rate=learning_rate, weight_decay=weight_decay, mask=decay_mask)
 
 
-def init_state(params, learning_rate, weight_decay, decay_mask=None) -> TrainState:
-    """The trainer state before the first epoch (vmap it over sweep points)."""
+def init_state(params, learning_rate, weight_decay, decay_mask=None, hyper=None) -> TrainState:
+    """The trainer state before the first epoch (vmap it over sweep points).
+
+    ``hyper`` is handed to the loss as its last argument, unchanged by training.
+    """
     opt = make_optimizer(learning_rate, weight_decay, decay_mask)
     return TrainState(params=params, opt_state=opt.init(params), best_params=params,
                       best_val=jnp.asarray(jnp.inf, jnp.float32),
                       best_epoch=jnp.asarray(-1, jnp.int32), since=jnp.asarray(0, jnp.int32),
-                      stopped=jnp.asarray(False), epoch=jnp.asarray(0, jnp.int32))
+                      stopped=jnp.asarray(False), epoch=jnp.asarray(0, jnp.int32),
+                      hyper=hyper)
 
 
 def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
@@ -98,7 +108,7 @@ def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static,
     opt = make_optimizer(0.0, 0.0, decay_mask)  # the values in opt_state are the ones used
     perm = jax.random.permutation(jax.random.fold_in(key, state.epoch), train_idx)
     batches = perm[: n_batches * batch_size].reshape(n_batches, batch_size)
-    loss = lambda p, idx: loss_fn(p, data, idx, static)  # noqa: E731
+    loss = lambda p, idx: loss_fn(p, data, idx, static, state.hyper)  # noqa: E731
 
     def step(carry, idx):
         p, o = carry
@@ -116,7 +126,7 @@ def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static,
                      best_val=jnp.where(better, val, state.best_val),
                      best_epoch=jnp.where(better, state.epoch, state.best_epoch),
                      since=since, stopped=state.stopped | (since >= patience),
-                     epoch=state.epoch + 1)
+                     epoch=state.epoch + 1, hyper=state.hyper)
     return new, jnp.mean(losses), val
 
 
@@ -168,8 +178,8 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
     """Minibatch training with early stopping on a validation split.
 
     Args:
-        loss_fn: ``(params, data, idx[b], static) -> scalar`` mean loss over the
-            examples ``idx`` of ``data``. A module-level function: it is a static
+        loss_fn: ``(params, data, idx[b], static, hyper) -> scalar`` mean loss over
+            the examples ``idx`` of ``data`` (``hyper`` from :func:`init_state`). A module-level function: it is a static
             argument of the compiled epoch, so the epoch compiles once per
             configuration and is reused across calls.
         state: from :func:`init_state`, or stacked on a leading sweep axis (then

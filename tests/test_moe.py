@@ -81,7 +81,8 @@ def test_gate_learns_thresholds_and_beats_single_experts(trained):
     assert hist["val_loss"][hist["best_epoch"]] < hist["val_loss"][0]
     cal = moe.gate_calibration(gate)
     # Expert a reports eps up to 1.8 on normal frames: its learned threshold moves up.
-    assert cal["a"]["threshold_scale"] > 1.15
+    assert cal["a"]["threshold_scale"] == [pytest.approx(cal["a"]["threshold_scale"][0])]
+    assert cal["a"]["threshold_scale"][0] > 1.15
     eps, label, phase, skill = synthetic(1)
     g = moe.gate_predict(gate, eps, phase, skill)
     f1_gate = frame_metrics(np.asarray(g.pred), label, dt=0.1)["f1"]
@@ -252,3 +253,88 @@ def test_numpy_integers_are_accepted_and_the_confidence_is_eq_5():
     np.testing.assert_allclose(np.asarray(confidence(jnp.asarray(eps), alpha)), ref, rtol=1e-6)
     np.testing.assert_allclose(ref[2], 0.5)  # 0.5 at the threshold, rising away from it
     assert gmr_confidence is confidence
+
+
+def test_gate_learns_a_threshold_per_group():
+    """Input a's normal frames reach eps 1.8 in group 1 but only 0.9 in group 0: the
+    learned scale of group 1 rises above that of group 0."""
+    eps, label, phase, skill = synthetic(0)
+    eps = eps.copy()
+    groups = np.zeros(eps.shape, np.int32)
+    groups[:, 30:, 0] = 1
+    eps[:, :30, 0] /= 2.0  # group 0 of input a is calibrated as it is
+    gate, _ = moe.train_gate(eps, label, phase, skill, key=jax.random.key(0),
+                             expert_names=("a", "b"), num_skills=1, epochs=120,
+                             groups=groups, num_groups=(2, 1), alpha_index=(0, 1))
+    cal = moe.gate_calibration(gate)
+    assert len(cal["a"]["threshold_scale"]) == 2 and len(cal["b"]["threshold_scale"]) == 1
+    assert cal["a"]["threshold_scale"][1] > cal["a"]["threshold_scale"][0] + 0.2
+    with pytest.raises(ValueError, match="groups of input"):
+        moe.gate_predict(gate, eps, phase, skill, groups=groups + 1)
+    # online, frame by frame with the groups, as on the whole episode
+    whole = np.asarray(moe.gate_predict(gate, eps[:1], phase[:1], skill[:1], groups[:1]).prob)
+    state = moe.gate_stream_init(gate)
+    for t in range(eps.shape[1]):
+        state, p, _ = moe.gate_stream_step(gate, state, eps[0, t], phase[0, t], 0, groups[0, t])
+        assert abs(float(p) - whole[0, t]) < 1e-5
+
+
+def test_calibration_parameters_get_no_weight_decay():
+    from ivadjax._trainer import make_optimizer
+    from ivadjax.moe._gate import _decay_mask
+
+    params = {"net": {"w": jnp.ones(3)}, "log_scale": jnp.ones((2, 1)), "log_alpha": jnp.ones(2)}
+    opt = make_optimizer(0.1, 1.0, _decay_mask)
+    zero = jax.tree.map(jnp.zeros_like, params)
+    upd, _ = opt.update(zero, opt.init(params), params)
+    assert float(jnp.abs(upd["net"]["w"]).max()) > 0  # decayed
+    assert float(jnp.abs(upd["log_scale"]).max()) == 0 and float(jnp.abs(upd["log_alpha"]).max()) == 0
+
+
+def test_gate_sweep_equals_sequential_training():
+    eps, label, phase, skill = synthetic(3, b=16, t=30)
+    kw = dict(expert_names=("a", "b"), num_skills=1, epochs=6, batch_size=4)
+    points = [dict(key=jax.random.key(1), learning_rate=1e-2, init_alpha=2.0, early_weight=3.0),
+              dict(key=jax.random.key(2), learning_rate=3e-2, init_alpha=1.0, early_weight=1.0),
+              dict(key=jax.random.key(1), learning_rate=3e-3, init_alpha=4.0, early_weight=10.0)]
+    swept = moe.train_gate_sweep(eps, label, phase, skill, points=points, **kw)
+    for pt, (g_sw, h_sw) in zip(points, swept):
+        g_seq, h_seq = moe.train_gate(eps, label, phase, skill, **kw, **pt)
+        # float32: under vmap XLA may sum in another order, and Adam's division by the
+        # gradient's running scale magnifies the last bits of near-zero gradients
+        for a, b in zip(jax.tree.leaves(g_sw.params), jax.tree.leaves(g_seq.params)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=2e-5)
+        np.testing.assert_allclose(h_sw["val_loss"], h_seq["val_loss"], rtol=2e-5)
+        assert h_sw["best_epoch"] == h_seq["best_epoch"]
+    with pytest.raises(ValueError, match="change the program"):
+        moe.train_gate_sweep(eps, label, phase, skill, points=[dict(hidden=8)], key=points[0]["key"],
+                             **kw)
+
+
+def test_gate_training_resumes_after_an_interruption(tmp_path):
+    eps, label, phase, skill = synthetic(4, b=12, t=30)
+    kw = dict(key=jax.random.key(0), expert_names=("a", "b"), num_skills=1, epochs=8,
+              batch_size=4, patience=50)
+    full, h_full = moe.train_gate(eps, label, phase, skill, **kw)
+    ckpt = str(tmp_path / "ckpt")
+    import ivadjax._trainer as T
+
+    real = T._run_epoch
+    calls = {"n": 0}
+
+    def failing(*a, **k):  # the machine goes away during epoch 6
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    T._run_epoch = failing
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            moe.train_gate(eps, label, phase, skill, checkpoint_dir=ckpt, **kw)
+    finally:
+        T._run_epoch = real
+    resumed, h_res = moe.train_gate(eps, label, phase, skill, checkpoint_dir=ckpt, **kw)
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert h_full["val_loss"] == h_res["val_loss"]

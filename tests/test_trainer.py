@@ -19,7 +19,7 @@ TR, VA = np.arange(72), np.arange(72, N)
 CFG = TrainConfig(epochs=12, batch_size=16, patience=50, checkpoint_every=3)
 
 
-def _loss(params, data, idx, static):
+def _loss(params, data, idx, static, hyper):
     x, y = data
     pred = x[idx] @ params["w"] + params["b"]
     return jnp.mean((pred - y[idx]) ** 2)

@@ -1,11 +1,15 @@
 """The learned gate: a causal mixture of calibrated experts, trained end to end.
 
 Seed 002 fuses experts by winner-takes-all (eq. 11) with hand-set thresholds and
-confidence slopes. Here every expert e keeps its own score ``eps_e`` (its distance
-relative to its threshold) and gets two learned calibration parameters, a threshold
-scale ``s_e`` and a slope ``alpha_e``:
+confidence slopes. Here every gate input e keeps its own score ``eps_e`` (its distance
+relative to its threshold) and gets learned calibration parameters at the
+granularity its expert thresholds at: a threshold scale ``s_e[g]`` per threshold
+group ``g`` (for the GMR expert, one per skill and mixture component: ``g(t)`` is the
+frame's skill and active component; one group for a visual threshold) and a slope
+``alpha_a`` per expert (inputs of one expert, e.g. the GMR force and distance
+modalities, share it, as the expert has one slope):
 
-    eps'_e = eps_e / s_e
+    eps'_e = eps_e / s_e[g_e(t)]
     p_e    = sigmoid(alpha_e (eps'_e - 1))          calibrated anomaly probability
     c_e    = sigmoid(alpha_e |eps'_e - 1|)          confidence, as eq. 5
 
@@ -16,8 +20,12 @@ mixture weights ``w_e(t)``; the fused anomaly probability is
     p(t) = sum_e w_e(t) p_e(t)
 
 so the weights say which expert drove an alarm. The frame-wise binary cross-entropy
-of ``p`` is minimised with optax over vmapped episodes; its gradient reaches the
-network and every ``s_e`` and ``alpha_e``, so thresholds are learned, not hand-set.
+of ``p`` is minimised with the shared trainer (``ivadjax/_trainer.py``: AdamW, early
+stopping, resumable checkpoints); its gradient reaches the network and every scale
+and slope, so thresholds are learned, not hand-set. Weight decay applies to the
+network only, never to the calibration. ``gate_calibration`` gives the learned
+values, to be written back into the experts. ``train_gate_sweep`` trains several
+settings (learning rate, initial slope, onset weight, seed) in one vmapped program.
 
 Online, ``gate_stream_step`` runs the same network frame by frame over a window of
 the last ``receptive_field`` frames (state ``GateStream``), with the same outputs.
@@ -25,22 +33,21 @@ the last ``receptive_field`` frames (state ``GateStream``), with the same output
 
 from __future__ import annotations
 
-import functools
-import math
 from typing import NamedTuple, Sequence
 
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
-from ivadjax._checks import (as_float_array, check_array, check_key, check_positive_int,
-                             check_range, is_concrete)
+from ivadjax._checks import (as_float_array, check_array, check_int, check_key,
+                             check_positive_int, check_range, is_concrete)
+from ivadjax._trainer import TrainConfig, fit, init_state
 from ivadjax.moe._gate_net import CausalGateNet
 
-__all__ = ["Gate", "GateOutput", "GateStream", "train_gate", "gate_predict",
-           "gate_calibration", "onset_weights", "gate_stream_init", "gate_stream_step"]
+__all__ = ["Gate", "GateOutput", "GateStream", "train_gate", "train_gate_sweep", "SWEEPABLE",
+           "gate_predict", "gate_calibration", "onset_weights", "gate_stream_init",
+           "gate_stream_step"]
 
 _EPS = 1e-6
 
@@ -50,10 +57,12 @@ class Gate:
     """A trained gate (pytree).
 
     Attributes:
-        params: ``{"net": network params, "log_scale": [E], "log_alpha": [E]}``.
-        expert_names: static names of the E experts, in input order.
+        params: ``{"net": network params, "log_scale": [E, G], "log_alpha": [A]}``.
+        expert_names: static names of the E gate inputs, in input order.
         num_skills: static S (skill one-hot width).
         hidden, kernel, layers: static network sizes.
+        num_groups: static threshold groups per input (``G = max(num_groups)``).
+        alpha_index: static, per input the index of its slope in ``log_alpha``.
     """
 
     params: dict
@@ -62,6 +71,8 @@ class Gate:
     hidden: int = flax.struct.field(pytree_node=False, default=16)
     kernel: int = flax.struct.field(pytree_node=False, default=4)
     layers: int = flax.struct.field(pytree_node=False, default=2)
+    num_groups: tuple = flax.struct.field(pytree_node=False, default=())
+    alpha_index: tuple = flax.struct.field(pytree_node=False, default=())
 
     @property
     def net(self) -> CausalGateNet:
@@ -85,15 +96,19 @@ class GateOutput(NamedTuple):
     expert_prob: jax.Array
 
 
-def _calibrate(eps, log_scale, log_alpha):
-    e = jnp.maximum(eps, 0.0) * jnp.exp(-log_scale)
-    alpha = jnp.exp(log_alpha)
-    return e, jax.nn.sigmoid(alpha * (e - 1.0)), jax.nn.sigmoid(alpha * jnp.abs(e - 1.0))
+def _calibrate(eps, group, log_scale, log_alpha, alpha_index):
+    """eps, group ``[..., E]`` -> calibrated eps', p_e, c_e ``[..., E]``."""
+    e = eps.shape[-1]
+    ls = log_scale[jnp.arange(e), group]  # [..., E]
+    x = jnp.maximum(eps, 0.0) * jnp.exp(-ls)
+    alpha = jnp.exp(log_alpha[jnp.asarray(alpha_index)])  # [E]
+    return x, jax.nn.sigmoid(alpha * (x - 1.0)), jax.nn.sigmoid(alpha * jnp.abs(x - 1.0))
 
 
-def _forward(params, net: CausalGateNet, eps, phase, skill, num_skills: int, valid=None):
-    """eps ``[B, T, E]``, phase ``[B, T]``, skill ``[B, T]`` -> (prob, weights, p_e)."""
-    e, p, c = _calibrate(eps, params["log_scale"], params["log_alpha"])
+def _forward(params, net: CausalGateNet, eps, group, phase, skill, num_skills: int,
+             alpha_index, valid=None):
+    """eps, group ``[B, T, E]``, phase, skill ``[B, T]`` -> (prob, weights, p_e)."""
+    e, p, c = _calibrate(eps, group, params["log_scale"], params["log_alpha"], alpha_index)
     feats = jnp.concatenate([jnp.log(e + 1e-3), p, c, phase[..., None],
                              jax.nn.one_hot(skill, num_skills, dtype=eps.dtype)], axis=-1)
     weights = jax.nn.softmax(net.apply(params["net"], feats, valid), axis=-1)
@@ -129,77 +144,98 @@ def _check_inputs(eps, phase, skill, num_skills, label=None):
     return eps, phase, skill.astype(jnp.int32), label
 
 
-def _gate_loss(params, net, data, idx, num_skills):
-    eps, phase, skill, label, frame_weight, pos_weight = data
-    prob, _, _ = _forward(params, net, eps[idx], phase[idx], skill[idx], num_skills)
-    return _bce(prob, label[idx], frame_weight[idx], pos_weight)
+def _check_groups(groups, num_groups, shape):
+    """Threshold groups ``[B, T, E]`` int and their counts per input (default: 1 each)."""
+    e = shape[-1]
+    if groups is None:
+        if num_groups is not None:
+            raise ValueError("num_groups needs groups (the group of every frame and input)")
+        return jnp.zeros(shape, jnp.int32), (1,) * e
+    groups = check_array("groups", jnp.asarray(groups))
+    if tuple(groups.shape) != tuple(shape) or not jnp.issubdtype(groups.dtype, jnp.integer):
+        raise ValueError(f"groups must be an integer array of shape {tuple(shape)} like eps, "
+                         f"got {groups.dtype}{tuple(groups.shape)}")
+    if num_groups is None or len(num_groups) != e:
+        raise ValueError(f"num_groups must give the number of groups of each of the {e} "
+                         f"inputs, got {num_groups!r}")
+    num_groups = tuple(check_positive_int(f"num_groups[{i}]", g) for i, g in enumerate(num_groups))
+    if is_concrete(groups) and groups.size:
+        lo = np.asarray(jnp.min(groups, axis=(0, 1)))
+        hi = np.asarray(jnp.max(groups, axis=(0, 1)))
+        bad = [i for i in range(e) if lo[i] < 0 or hi[i] >= num_groups[i]]
+        if bad:
+            raise ValueError(f"groups of input(s) {bad} are outside [0, num_groups)")
+    return groups.astype(jnp.int32), num_groups
 
 
-def onset_weights(label, early_frames: int, early_weight: float) -> jax.Array:
+def _check_alpha_index(alpha_index, e):
+    if alpha_index is None:
+        return tuple(range(e))
+    idx = tuple(check_int(f"alpha_index[{i}]", a, minimum=0) for i, a in enumerate(alpha_index))
+    if len(idx) != e:
+        raise ValueError(f"alpha_index must give one slope index per input ({e}), got {idx}")
+    if sorted(set(idx)) != list(range(len(set(idx)))):
+        raise ValueError(f"alpha_index must number the slopes 0, 1, ... without gaps, got {idx}")
+    return idx
+
+
+def onset_weights(label, early_frames: int, early_weight) -> jax.Array:
     """Frame weights ``[B, T]``: ``early_weight`` on the first ``early_frames`` anomalous
     frames of each episode (from its first ground-truth frame), 1 elsewhere.
 
     Weighting the frames right after the onset makes a late alarm cost more than the
     same number of missed frames later on, which pushes the gate to detect early.
     """
+    return jnp.where(_onset_mask(label, early_frames), early_weight, 1.0).astype(jnp.float32)
+
+
+def _onset_mask(label, early_frames: int):
     label = jnp.asarray(label, bool)
     t = jnp.arange(label.shape[1])[None]
     onset = jnp.where(label.any(axis=1), jnp.argmax(label, axis=1), label.shape[1])[:, None]
-    early = (t >= onset) & (t < onset + early_frames)
-    return jnp.where(early, early_weight, 1.0).astype(jnp.float32)
+    return (t >= onset) & (t < onset + early_frames)
 
 
-@functools.partial(jax.jit, static_argnames=("sizes", "num_skills", "n_batches", "batch_size",
-                                             "optimiser"))
-def _epoch(state, key, data, tr, va, *, sizes, num_skills, n_batches, batch_size, optimiser):
-    """One epoch of AdamW over shuffled minibatches of training episodes (one compile
-    per configuration, reused across calls), then the validation loss."""
-    e, hidden, kernel, layers = sizes
+def _gate_loss(params, data, idx, static, hyper):
+    """Weighted frame-wise BCE of the fused probability over episodes ``idx``."""
+    eps, group, phase, skill, label, early = data
+    e, hidden, kernel, layers, num_skills, alpha_index = static
     net = CausalGateNet(num_experts=e, hidden=hidden, kernel=kernel, layers=layers)
-    opt = optax.adamw(optimiser[0], weight_decay=optimiser[1])
-    loss_fn = lambda p, idx: _gate_loss(p, net, data, idx, num_skills)  # noqa: E731
-    perm = jax.random.permutation(key, tr)[: n_batches * batch_size].reshape(n_batches, -1)
-
-    def step(carry, idx):
-        p, o = carry
-        loss, g = jax.value_and_grad(loss_fn)(p, idx)
-        upd, o = opt.update(g, o, p)
-        return (optax.apply_updates(p, upd), o), loss
-
-    (p, o), losses = jax.lax.scan(step, state, perm)
-    return (p, o), jnp.mean(losses), loss_fn(p, va)
+    prob, _, _ = _forward(params, net, eps[idx], group[idx], phase[idx], skill[idx], num_skills,
+                          alpha_index)
+    weight = jnp.where(early[idx], hyper["early_weight"], 1.0)
+    return _bce(prob, label[idx], weight, hyper["pos_weight"])
 
 
-def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
-               num_skills: int, epochs: int = 200, batch_size: int = 64,
-               learning_rate: float = 1e-2, val_fraction: float = 0.2, patience: int = 20,
-               hidden: int = 16, kernel: int = 4, layers: int = 2, init_alpha: float = 2.0,
-               pos_weight: float = 1.0, early_frames: int = 10, early_weight: float = 3.0,
-               weight_decay: float = 1e-4):
-    """Trains the gate and the experts' calibration on labelled episodes.
+def _decay_mask(params):
+    """Weight decay on the network only, never on the calibration."""
+    return {"net": jax.tree.map(lambda _: True, params["net"]),
+            "log_scale": False, "log_alpha": False}
 
-    Args:
-        eps: ``[B, T, E]`` expert scores relative to their thresholds (``ExpertOutput.eps``
-            of each expert, stacked on the last axis).
-        label: ``[B, T]`` ground truth per frame.
-        phase: ``[B, T]`` motion phase in [0, 1]; skill: ``[B, T]`` skill index.
-        key: PRNG key: network init, validation split, minibatch order.
-        expert_names: the E names, in the order of ``eps``.
-        num_skills: S.
-        epochs, batch_size, learning_rate, weight_decay: optimisation (AdamW).
-        val_fraction: share of episodes held out for early stopping.
-        patience: epochs without a better validation loss before stopping.
-        hidden, kernel, layers: network size (see ``CausalGateNet``).
-        init_alpha: initial confidence slope of every expert.
-        pos_weight: weight of anomalous frames in the loss.
-        early_frames, early_weight: the first ``early_frames`` anomalous frames of each
-            episode weigh ``early_weight`` in the loss (see ``onset_weights``); 1 = off.
 
-    Returns:
-        ``(gate, history)``: the parameters of the best validation epoch, and a dict
-        with ``train_loss`` and ``val_loss`` per epoch and ``best_epoch``.
-    """
-    key = check_key("key", key)
+def _init_params(key, net, e, g, a, num_skills, init_alpha, dtype=jnp.float32):
+    f_in = 3 * e + 1 + num_skills
+    return {"net": net.init(key, jnp.zeros((1, 4, f_in), dtype)),
+            "log_scale": jnp.zeros((e, g), dtype),
+            "log_alpha": jnp.full((a,), jnp.log(init_alpha), dtype)}
+
+
+class _Setup(NamedTuple):
+    names: tuple
+    num_skills: int
+    num_groups: tuple
+    alpha_index: tuple
+    net: CausalGateNet
+    static: tuple
+    data: tuple
+    train_idx: np.ndarray
+    val_idx: np.ndarray
+    config: TrainConfig
+
+
+def _setup(eps, label, phase, skill, groups, num_groups, alpha_index, *, expert_names,
+           num_skills, epochs, batch_size, val_fraction, patience, hidden, kernel, layers,
+           early_frames) -> _Setup:
     if isinstance(expert_names, str):
         raise ValueError(f"expert_names must be a sequence of names, got the string {expert_names!r}")
     names = tuple(str(n) for n in expert_names)
@@ -208,67 +244,186 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
     b, t, e = eps.shape
     if len(names) != e:
         raise ValueError(f"expert_names has {len(names)} names for {e} experts in eps")
+    groups, num_groups = _check_groups(groups, num_groups, eps.shape)
+    alpha_index = _check_alpha_index(alpha_index, e)
     val_fraction = check_range("val_fraction", val_fraction, low=0.0, high=1.0,
                                low_open=True, high_open=True)
     n_val = max(1, int(round(b * val_fraction)))
     if b - n_val < 1:
         raise ValueError(f"need at least 2 episodes to train with a validation split, got {b}")
-    epochs = check_positive_int("epochs", epochs)
-    patience = check_positive_int("patience", patience)
     hidden = check_positive_int("hidden", hidden)
     kernel = check_positive_int("kernel", kernel)
     layers = check_positive_int("layers", layers)
-    learning_rate = check_range("learning_rate", learning_rate, low=0.0, low_open=True)
-    weight_decay = check_range("weight_decay", weight_decay, low=0.0)
-    init_alpha = check_range("init_alpha", init_alpha, low=0.0, low_open=True)
-    pos_weight = check_range("pos_weight", pos_weight, low=0.0, low_open=True)
     early_frames = check_positive_int("early_frames", early_frames, minimum=0)
-    early_weight = check_range("early_weight", early_weight, low=0.0, low_open=True)
-    batch_size = min(check_positive_int("batch_size", batch_size), b - n_val)
-    label = label.astype(bool)
-    k_init, k_split, k_epochs = jax.random.split(key, 3)
-    order = np.asarray(jax.random.permutation(k_split, b))
-    val_idx, tr_idx = order[:n_val], order[n_val:]
+    # Validation episodes evenly spaced over the batch (simulated batches come in
+    # random order): the same split for every seed of a sweep.
+    val_idx = np.unique(np.round(np.linspace(0, b - 1, n_val)).astype(np.int64))
+    train_idx = np.setdiff1d(np.arange(b), val_idx)
+    config = TrainConfig(epochs=check_positive_int("epochs", epochs),
+                         batch_size=min(check_positive_int("batch_size", batch_size),
+                                        train_idx.size),
+                         patience=check_positive_int("patience", patience))
     net = CausalGateNet(num_experts=e, hidden=hidden, kernel=kernel, layers=layers)
-    f_in = 3 * e + 1 + num_skills
-    params = {"net": net.init(k_init, jnp.zeros((1, 4, f_in), eps.dtype)),
-              "log_scale": jnp.zeros((e,), eps.dtype),
-              "log_alpha": jnp.full((e,), math.log(init_alpha), eps.dtype)}
-    n_batches = max(1, (b - n_val) // batch_size)
-    static = dict(sizes=(e, hidden, kernel, layers), num_skills=num_skills,
-                  n_batches=n_batches, batch_size=batch_size,
-                  optimiser=(float(learning_rate), float(weight_decay)))
-    data = (eps, phase, skill, label, onset_weights(label, early_frames, early_weight),
-            jnp.asarray(pos_weight, eps.dtype))
-    tr, va = jnp.asarray(tr_idx), jnp.asarray(val_idx)
-    opt = optax.adamw(learning_rate, weight_decay=weight_decay)
-    state = (params, opt.init(params))
-    best, best_val, best_epoch, since = params, np.inf, -1, 0
-    hist_tr, hist_val = [], []
-    for i, k in enumerate(jax.random.split(k_epochs, epochs)):
-        state, tr_loss, val_loss = _epoch(state, k, data, tr, va, **static)
-        hist_tr.append(float(tr_loss)); hist_val.append(float(val_loss))
-        if not math.isfinite(hist_val[-1]):
-            raise ValueError("gate training diverged (non-finite validation loss); "
-                             "lower learning_rate")
-        if hist_val[-1] < best_val - 1e-6:
-            best, best_val, best_epoch, since = state[0], hist_val[-1], i, 0
-        else:
-            since += 1
-            if since >= patience:
-                break
-    gate = Gate(params=best, expert_names=names, num_skills=num_skills, hidden=hidden,
-                kernel=kernel, layers=layers)
-    return gate, {"train_loss": hist_tr, "val_loss": hist_val, "best_epoch": best_epoch}
+    static = (e, hidden, kernel, layers, num_skills, alpha_index)
+    data = (eps, groups, phase, skill, label.astype(bool), _onset_mask(label, early_frames))
+    return _Setup(names, num_skills, num_groups, alpha_index, net, static, data, train_idx,
+                  val_idx, config)
 
 
-def gate_predict(gate: Gate, eps, phase, skill) -> GateOutput:
+def _point(su: _Setup, key, learning_rate, weight_decay, init_alpha, early_weight, pos_weight):
+    """Trainer state and epoch key of one training run (vmappable over its values)."""
+    k_init, k_epochs = jax.random.split(key)
+    params = _init_params(k_init, su.net, len(su.names), max(su.num_groups),
+                          len(set(su.alpha_index)), su.num_skills, init_alpha)
+    hyper = {"early_weight": jnp.asarray(early_weight, jnp.float32),
+             "pos_weight": jnp.asarray(pos_weight, jnp.float32)}
+    return init_state(params, learning_rate, weight_decay, _decay_mask, hyper), k_epochs
+
+
+def _gate_of(su: _Setup, params) -> "Gate":
+    return Gate(params=params, expert_names=su.names, num_skills=su.num_skills,
+                hidden=su.net.hidden, kernel=su.net.kernel, layers=su.net.layers,
+                num_groups=su.num_groups, alpha_index=su.alpha_index)
+
+
+def _history(state, hist, i=None):
+    pick = (lambda a: a) if i is None else (lambda a: a[i])  # noqa: E731
+    tr, va = np.asarray(pick(hist["train_loss"])), np.asarray(pick(hist["val_loss"]))
+    ran = np.isfinite(va)
+    return {"train_loss": tr[ran].tolist(), "val_loss": va[ran].tolist(),
+            "best_epoch": int(np.asarray(pick(state.best_epoch)))}
+
+
+def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
+               num_skills: int, groups=None, num_groups: Sequence[int] = None,
+               alpha_index: Sequence[int] = None, epochs: int = 200, batch_size: int = 64,
+               learning_rate: float = 1e-2, val_fraction: float = 0.2, patience: int = 20,
+               hidden: int = 16, kernel: int = 4, layers: int = 2, init_alpha: float = 2.0,
+               pos_weight: float = 1.0, early_frames: int = 10, early_weight: float = 3.0,
+               weight_decay: float = 1e-4, checkpoint_dir: str = None, progress: str = None):
+    """Trains the gate and the experts' calibration on labelled episodes.
+
+    Args:
+        eps: ``[B, T, E]`` expert scores relative to their thresholds (``ExpertOutput.eps``
+            of each gate input, stacked on the last axis).
+        label: ``[B, T]`` ground truth per frame.
+        phase: ``[B, T]`` motion phase in [0, 1]; skill: ``[B, T]`` skill index.
+        key: PRNG key: network init and minibatch order.
+        expert_names: the E input names, in the order of ``eps``.
+        num_skills: S.
+        groups: ``[B, T, E]`` int threshold group of each frame and input (e.g. skill
+            and active GMM component); ``None``: one group per input.
+        num_groups: with ``groups``, the number of groups of each input.
+        alpha_index: per input, which learned slope it uses (inputs of one expert
+            share one); default: a slope per input.
+        epochs, batch_size, learning_rate, weight_decay: optimisation (AdamW; no
+            weight decay on the calibration).
+        val_fraction: share of episodes (evenly spaced) held out for early stopping.
+        patience: epochs without a better validation loss before stopping.
+        hidden, kernel, layers: network size (see ``CausalGateNet``).
+        init_alpha: initial confidence slope of every expert.
+        pos_weight: weight of anomalous frames in the loss.
+        early_frames, early_weight: the first ``early_frames`` anomalous frames of each
+            episode weigh ``early_weight`` in the loss (see ``onset_weights``); 1 = off.
+        checkpoint_dir: write resumable checkpoints there (and resume from them).
+        progress: label of a progress bar over epochs.
+
+    Returns:
+        ``(gate, history)``: the parameters of the best validation epoch, and a dict
+        with ``train_loss`` and ``val_loss`` per epoch run and ``best_epoch``.
+    """
+    key = check_key("key", key)
+    su = _setup(eps, label, phase, skill, groups, num_groups, alpha_index,
+                expert_names=expert_names, num_skills=num_skills, epochs=epochs,
+                batch_size=batch_size, val_fraction=val_fraction, patience=patience,
+                hidden=hidden, kernel=kernel, layers=layers, early_frames=early_frames)
+    vals = _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight)
+    state, k_epochs = _point(su, key, *vals)
+    state, hist = fit(_gate_loss, state, su.data, key=k_epochs, train_idx=su.train_idx,
+                      val_idx=su.val_idx, config=su.config, static=su.static,
+                      decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress)
+    return _gate_of(su, state.best_params), _history(state, hist)
+
+
+def _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight):
+    return (check_range("learning_rate", learning_rate, low=0.0, low_open=True),
+            check_range("weight_decay", weight_decay, low=0.0),
+            check_range("init_alpha", init_alpha, low=0.0, low_open=True),
+            check_range("early_weight", early_weight, low=0.0, low_open=True),
+            check_range("pos_weight", pos_weight, low=0.0, low_open=True))
+
+
+#: ``train_gate`` arguments that ``train_gate_sweep`` takes one value per point of.
+SWEEPABLE = ("key", "learning_rate", "weight_decay", "init_alpha", "early_weight", "pos_weight")
+
+
+def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwargs):
+    """Trains one gate per point in one vmapped program.
+
+    Args:
+        eps, label, phase, skill: as :func:`train_gate` (shared by every point).
+        points: per point, values of the :data:`SWEEPABLE` arguments (``key`` a PRNG
+            key; the others numbers); arguments a point leaves out take ``kwargs``'s
+            value or ``train_gate``'s default.
+        **kwargs: the other ``train_gate`` arguments, the same for every point.
+
+    Returns:
+        A list of ``(gate, history)``, one per point; each equals what
+        :func:`train_gate` returns for that point's arguments.
+    """
+    import inspect
+
+    if not points:
+        raise ValueError("points must hold at least one sweep point")
+    defaults = {k: v.default for k, v in inspect.signature(train_gate).parameters.items()
+                if v.default is not inspect.Parameter.empty}
+    for i, pt in enumerate(points):
+        unknown = sorted(set(pt) - set(SWEEPABLE))
+        if unknown:
+            raise ValueError(f"points[{i}] sets {unknown}, which change the program; only "
+                             f"{list(SWEEPABLE)} sweep in one vmapped program")
+    bad = sorted(set(kwargs) & set(SWEEPABLE) - {"key"})
+    shared = {k: kwargs.pop(k) for k in bad}
+    base_key = kwargs.pop("key", None)
+    su = _setup(eps, label, phase, skill, kwargs.pop("groups", None),
+                kwargs.pop("num_groups", None), kwargs.pop("alpha_index", None),
+                **{k: kwargs.pop(k, defaults[k]) for k in (
+                    "epochs", "batch_size", "val_fraction", "patience", "hidden", "kernel",
+                    "layers", "early_frames")}, expert_names=kwargs.pop("expert_names"),
+                num_skills=kwargs.pop("num_skills"))
+    checkpoint_dir = kwargs.pop("checkpoint_dir", None)
+    progress = kwargs.pop("progress", None)
+    if kwargs:
+        raise ValueError(f"unknown train_gate arguments {sorted(kwargs)}")
+    keys, vals = [], []
+    for i, pt in enumerate(points):
+        get = lambda k: pt.get(k, shared.get(k, defaults[k]))  # noqa: E731
+        k = pt.get("key", base_key)
+        if k is None:
+            raise ValueError(f"points[{i}] needs a key (or pass key=...)")
+        keys.append(check_key(f"points[{i}].key", k))
+        vals.append(_point_values(get("learning_rate"), get("weight_decay"), get("init_alpha"),
+                                  get("early_weight"), get("pos_weight")))
+    cols = [jnp.asarray(c, jnp.float32) for c in zip(*vals)]
+    states, k_epochs = jax.vmap(lambda k, *v: _point(su, k, *v))(jnp.stack(keys), *cols)
+    states, hist = fit(_gate_loss, states, su.data, key=k_epochs, train_idx=su.train_idx,
+                       val_idx=su.val_idx, config=su.config, static=su.static,
+                       decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress)
+    out = []
+    for i in range(len(points)):
+        params = jax.tree.map(lambda a: a[i], states.best_params)
+        out.append((_gate_of(su, params), _history(states, hist, i)))
+    return out
+
+
+def gate_predict(gate: Gate, eps, phase, skill, groups=None) -> GateOutput:
     """Fused anomaly probability and expert weights per frame.
 
     Args:
         gate: a trained ``Gate``.
         eps: ``[B, T, E]`` expert scores in the order of ``gate.expert_names``.
         phase, skill: ``[B, T]``.
+        groups: ``[B, T, E]`` threshold groups, as in training (``None``: group 0).
 
     Returns:
         ``GateOutput`` (``prob``, ``pred``, ``weights``, ``expert_prob``).
@@ -279,21 +434,36 @@ def gate_predict(gate: Gate, eps, phase, skill) -> GateOutput:
     if eps.shape[-1] != len(gate.expert_names):
         raise ValueError(f"eps has {eps.shape[-1]} experts, the gate was trained on "
                          f"{len(gate.expert_names)}: {list(gate.expert_names)}")
-    prob, w, p = _predict(gate, eps, phase, skill)
+    if groups is None:
+        groups = jnp.zeros(eps.shape, jnp.int32)
+    else:
+        groups, _ = _check_groups(groups, _num_groups(gate), eps.shape)
+    prob, w, p = _predict(gate, eps, groups, phase, skill)
     return GateOutput(prob=prob, pred=prob > 0.5, weights=w, expert_prob=p)
 
 
+def _num_groups(gate: Gate) -> tuple:
+    return gate.num_groups or (1,) * len(gate.expert_names)
+
+
+def _alpha_index(gate: Gate) -> tuple:
+    return gate.alpha_index or tuple(range(len(gate.expert_names)))
+
+
 @jax.jit
-def _predict(gate: Gate, eps, phase, skill):
-    return _forward(gate.params, gate.net, eps, phase, skill, gate.num_skills)
+def _predict(gate: Gate, eps, groups, phase, skill):
+    return _forward(gate.params, gate.net, eps, groups, phase, skill, gate.num_skills,
+                    _alpha_index(gate))
 
 
 def gate_calibration(gate: Gate) -> dict:
-    """The learned calibration per expert: ``{name: {"threshold_scale", "alpha"}}``."""
+    """The learned calibration per input:
+    ``{name: {"threshold_scale": [G_e] per group, "alpha": slope}}``."""
     s = np.exp(np.asarray(gate.params["log_scale"]))
     a = np.exp(np.asarray(gate.params["log_alpha"]))
-    return {n: {"threshold_scale": float(s[i]), "alpha": float(a[i])}
-            for i, n in enumerate(gate.expert_names)}
+    idx = _alpha_index(gate)
+    return {n: {"threshold_scale": s[i, :g].tolist(), "alpha": float(a[idx[i]])}
+            for i, (n, g) in enumerate(zip(gate.expert_names, _num_groups(gate)))}
 
 
 class GateStream(NamedTuple):
@@ -301,11 +471,13 @@ class GateStream(NamedTuple):
 
     Attributes:
         eps: ``[R, E]`` expert scores, oldest first.
+        group: ``[R, E]`` int32 threshold groups.
         phase: ``[R]``; skill: ``[R]`` int32.
         valid: ``[R]`` bool, False for slots before the first frame.
     """
 
     eps: jax.Array
+    group: jax.Array
     phase: jax.Array
     skill: jax.Array
     valid: jax.Array
@@ -314,21 +486,24 @@ class GateStream(NamedTuple):
 def gate_stream_init(gate: Gate) -> GateStream:
     """The empty state before an execution's first frame."""
     r, e = gate.net.receptive_field, len(gate.expert_names)
-    return GateStream(eps=jnp.zeros((r, e), jnp.float32), phase=jnp.zeros((r,), jnp.float32),
-                      skill=jnp.zeros((r,), jnp.int32), valid=jnp.zeros((r,), bool))
+    return GateStream(eps=jnp.zeros((r, e), jnp.float32), group=jnp.zeros((r, e), jnp.int32),
+                      phase=jnp.zeros((r,), jnp.float32), skill=jnp.zeros((r,), jnp.int32),
+                      valid=jnp.zeros((r,), bool))
 
 
 @jax.jit
-def _stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
+def _stream_step(gate: Gate, state: GateStream, eps_t, group_t, phase_t, skill_t):
     push = lambda buf, x: jnp.concatenate([buf[1:], jnp.asarray(x, buf.dtype)[None]])  # noqa: E731
-    state = GateStream(eps=push(state.eps, eps_t), phase=push(state.phase, phase_t),
-                       skill=push(state.skill, skill_t), valid=push(state.valid, True))
-    prob, w, p = _forward(gate.params, gate.net, state.eps[None], state.phase[None],
-                          state.skill[None], gate.num_skills, state.valid[None])
+    state = GateStream(eps=push(state.eps, eps_t), group=push(state.group, group_t),
+                       phase=push(state.phase, phase_t), skill=push(state.skill, skill_t),
+                       valid=push(state.valid, True))
+    prob, w, p = _forward(gate.params, gate.net, state.eps[None], state.group[None],
+                          state.phase[None], state.skill[None], gate.num_skills,
+                          _alpha_index(gate), state.valid[None])
     return state, prob[0, -1], w[0, -1]
 
 
-def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
+def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t, group_t=None):
     """One frame of the gate online: the same output as ``gate_predict`` on the whole
     execution so far, from the last ``receptive_field`` frames only, in one compiled
     call with no host synchronisation (for a robot's control loop).
@@ -340,6 +515,7 @@ def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
             Host values (Python or numpy) are checked here at no device cost; values
             already on the device are taken as they are (a skill outside
             ``[0, num_skills)`` then reads as no skill).
+        group_t: ``[E]`` int threshold groups of this frame (``None``: group 0).
 
     Returns:
         ``(state, prob, weights)``: the new state, the fused probability (scalar) and
@@ -355,4 +531,11 @@ def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t):
                 and 0 <= int(skill_t) < gate.num_skills):
             raise ValueError(f"skill_t must be an integer in [0, {gate.num_skills}), "
                              f"got {skill_t!r}")
-    return _stream_step(gate, state, eps_t, phase_t, skill_t)
+    if group_t is None:
+        group_t = np.zeros((e,), np.int32)
+    elif not isinstance(group_t, jax.Array):
+        g = np.asarray(group_t)
+        if g.shape != (e,) or not np.all((g >= 0) & (g < np.asarray(_num_groups(gate)))):
+            raise ValueError(f"group_t must be {e} group indices within num_groups "
+                             f"{list(_num_groups(gate))}, got {group_t!r}")
+    return _stream_step(gate, state, eps_t, group_t, phase_t, skill_t)

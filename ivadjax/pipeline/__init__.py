@@ -28,7 +28,7 @@ from ivadjax.pipeline._report import table_markdown
 from ivadjax.pipeline._runs import Run, load_expert_outputs, load_run, save_run, score_run
 from ivadjax.pipeline._splits import (SPLITS, simulate_splits, split_key, take_episodes,
                                       without_kind)
-from ivadjax.pipeline._trainer import TrainConfig, TrainState, fit, init_state, make_optimizer
+from ivadjax._trainer import TrainConfig, TrainState, fit, init_state, make_optimizer
 
 __all__ = [
     "SPLITS", "simulate_splits", "split_key", "take_episodes", "without_kind",
