@@ -9,7 +9,9 @@ of the algorithms"); gin binds them from outside. The configurables are:
   ``stage_classifier``): the keyword arguments of its ``fit`` (for ``gmr``, those of
   ``ivadjax.gmm.fit_skill_gmr``, e.g. ``gmr.num_components = 2``);
 - ``train_gate``: ``ivadjax.moe.train_gate`` (hidden size, layers, learning rate,
-  batch size, patience, onset weighting...).
+  batch size, patience, onset weighting...);
+- ``train``: ``train.experiment`` names the kind of experiment a config runs
+  (``EXPERIMENTS``; default ``'moe'``).
 
 Configs live in ``experiments/`` (``experiments/moe/base.gin`` and the files that
 include it); bindings on the command line: ``--gin-param 'train_gate.hidden = 32'``.
@@ -113,12 +115,34 @@ def bound_task() -> str:
         return inspect.signature(pipeline.run_experiment).parameters["task"].default
 
 
-def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
-    """Runs the configured experiment into ``out_dir``, inside the gin scope named after
-    its task (so ``pour/gmr.num_components = 10`` applies to the pouring task only)."""
+def _run_moe(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
+    # inside the gin scope named after its task (so ``pour/gmr.num_components = 10``
+    # applies to the pouring task only)
     with gin.config_scope(bound_task()):
         return run_experiment(out_dir, overwrite=overwrite, fit_fns=expert_fits,
                               train_gate=train_gate, **overrides)
+
+
+#: Experiment kinds a config can name with ``train.experiment = 'NAME'``: each a
+#: function ``(out_dir, *, overwrite, log) -> metrics`` that runs the configured
+#: experiment into a run folder.
+EXPERIMENTS = {"moe": _run_moe}
+
+
+def _train(experiment: str = "moe") -> str:
+    """The experiment kind of the parsed config (bound as ``train.experiment``)."""
+    return experiment
+
+
+_train_settings = gin.external_configurable(_train, name="train")
+
+
+def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
+    """Runs the configured experiment (kind ``train.experiment``, default ``'moe'``)."""
+    kind = _train_settings()
+    if kind not in EXPERIMENTS:
+        raise ValueError(f"train.experiment must be one of {sorted(EXPERIMENTS)}, got {kind!r}")
+    return EXPERIMENTS[kind](out_dir, overwrite=overwrite, **overrides)
 
 
 def operative_config() -> str:
