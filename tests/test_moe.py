@@ -49,7 +49,13 @@ def test_stage_output_eqs_9_and_10():
 def test_hold_frames_is_causal():
     vals = np.array([[10.0, 20.0, 30.0]])
     held = moe.hold_frames(vals, np.array([2, 5, 8]), 10)
-    np.testing.assert_array_equal(held, [[10, 10, 10, 10, 10, 20, 20, 20, 30, 30]])
+    # nothing before the first image at step 2: no later image is used there
+    np.testing.assert_array_equal(held, [[0, 0, 10, 10, 10, 20, 20, 20, 30, 30]])
+    out = moe.ExpertOutput(score=held, eps=held / 10, pred=held > 15, conf=np.full((1, 10), 0.9))
+    ab = moe.abstain_before_first_frame(out, np.array([2, 5, 8]), 10)
+    np.testing.assert_array_equal(np.asarray(ab.conf)[0, :2], 0.0)
+    np.testing.assert_array_equal(np.asarray(ab.pred)[0, :2], False)
+    np.testing.assert_array_equal(np.asarray(ab.conf)[0, 2:], 0.9)
 
 
 def synthetic(seed, b=48, t=60):

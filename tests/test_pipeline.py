@@ -164,8 +164,13 @@ def tiny_run(tmp_path_factory):
 def test_experiment_writes_a_complete_run(tiny_run):
     out, metrics = tiny_run
     for f in ("run.json", "metrics.json", "table.md", "models/gmr.npz", "models/gate.npz",
-              "expert_outputs/test.npz", "plots/tradeoff.png"):
+              "models/handset/gmr.npz", "expert_outputs/test.npz", "plots/tradeoff.png"):
         assert os.path.isfile(os.path.join(out, f)), f
+    assert metrics["methods"] == ["gate", "wta", "wta_calibrated", "gmr", "gmr_calibrated"]
+    # the learned calibration, moved into the experts, decides as the trained gate did
+    assert metrics["gate"]["write_back_agreement"] > 0.999
+    scales = metrics["gate"]["calibration"]["gmr_force"]["threshold_scale"]
+    assert len(scales) == 4 * 2  # one per skill and component (box_grasp: 4 skills, K = 2)
     with open(os.path.join(out, "metrics.json")) as f:
         saved = json.load(f)
     assert saved["gate"]["f1"] == pytest.approx(metrics["gate"]["f1"])
@@ -191,12 +196,32 @@ def test_loaded_run_scores_new_episodes_identically(tiny_run):
                              progress=False)["test"]
     res = P.score_run(run, test)
     saved = P.load_expert_outputs(os.path.join(out, "expert_outputs", "test.npz"))
-    np.testing.assert_array_equal(np.asarray(res["parts"]["gmr_force"].eps),
-                                  saved["part.gmr_force.eps"])
+    np.testing.assert_array_equal(np.asarray(res["scores"]["gmr"].parts["gmr_force"].score),
+                                  saved["part.gmr_force.score"])
     again = P.evaluate(res["preds"], test, window=run.manifest["window"])
-    for m in ("gate", "wta", "gmr"):
-        assert again[m]["f1"] == metrics[m]["f1"]
-        assert again[m]["f1_at_50"] == metrics[m]["f1_at_50"]
+    assert list(again) == metrics["methods"]
+    for m in metrics["methods"]:
+        assert again[m]["f1"] == metrics[m]["f1"], m
+        assert again[m]["f1_at_50"] == metrics[m]["f1_at_50"], m
+
+
+def test_rescored_calibration_equals_scoring_again(synthetic_fit):
+    """Thresholds written back into the GMR expert, applied to saved raw scores, give
+    what the calibrated expert gives when it scores the episodes again."""
+    from ivadjax.pipeline._fuse import rescore_experts, write_back
+
+    splits, fitted, scores, gate = synthetic_fit
+    cal, gate_wb = write_back(fitted, gate)
+    assert not np.allclose(np.asarray(cal["gmr"].detectors.d_max),
+                           np.asarray(fitted["gmr"].detectors.d_max))
+    assert float(np.abs(np.asarray(gate_wb.params["log_scale"])).max()) == 0.0
+    fast = rescore_experts(cal, scores["test"], splits["test"])["gmr"]
+    slow = P.score_experts(cal, splits["test"], CTX)["gmr"]
+    for a, b in zip(fast.output, slow.output):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    for p in slow.parts:
+        np.testing.assert_array_equal(np.asarray(fast.parts[p].pred),
+                                      np.asarray(slow.parts[p].pred))
 
 
 @pytest.mark.parametrize("kw, match", [

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ivadjax._types import Episodes, ExpertOutput
+from ivadjax.gmm._gmr import _condition
 from ivadjax.gmm._detector import (GMRDetector, _detect_modalities, _fuse_modalities,
                                    fit_gmr_detector)
 
@@ -174,16 +175,32 @@ def skill_gmr_detect_modalities(model: SkillGMR, episodes: Episodes) -> dict:
     return {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)}
 
 
+@jax.jit
+def _skill_components(model: SkillGMR, x_in, skill):
+    """The active component ``k = argmax_k P(k | x_in)`` of each frame's skill ``[N]``."""
+    def one(det):
+        i = det.num_inputs
+        cond = _condition(det.gmm, x_in, tuple(range(i)), tuple(range(i, i + det.num_outputs)))
+        return jnp.argmax(cond.weights, axis=1).astype(jnp.int32)
+
+    per_skill = jax.vmap(one)(model.detectors)  # [S, N]
+    return jnp.take_along_axis(per_skill, skill[None], axis=0)[0]
+
+
 def skill_gmr_detect_all(model: SkillGMR, episodes: Episodes):
-    """The fused output and the per-modality outputs from one scoring pass.
+    """The fused output, the per-modality outputs and the active components at once.
 
     Returns:
-        ``(fused, {modality: ExpertOutput})``, fields ``[B, T]``; ``fused`` equals
-        :func:`skill_gmr_detect` and the dict :func:`skill_gmr_detect_modalities`.
+        ``(fused, {modality: ExpertOutput}, component)``, fields ``[B, T]``: ``fused``
+        equals :func:`skill_gmr_detect`, the dict :func:`skill_gmr_detect_modalities`,
+        and ``component [B, T]`` int32 is the mixture component of the frame's skill
+        whose threshold ``D_max^k`` applies (eq. 4).
     """
     x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
     per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
     fused = _fuse_modalities(per)
     names = model.detectors.modality_names
+    comp = _skill_components(model, x_in, skill).reshape(b, t)
     return (ExpertOutput(*(x.reshape(b, t) for x in fused)),
-            {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)})
+            {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)},
+            comp)

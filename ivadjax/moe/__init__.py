@@ -18,7 +18,7 @@ Experts import neither the fusion nor the gate modules.
 """
 
 from ivadjax._types import ExpertOutput
-from ivadjax.moe._frames import hold_frames
+from ivadjax.moe._frames import abstain_before_first_frame, has_frame, hold_frames
 from ivadjax.moe._fusion import stack_outputs, winner_takes_all
 from ivadjax.moe._gate import (SWEEPABLE, Gate, GateOutput, GateStream, gate_calibration,
                                gate_predict, gate_stream_init, gate_stream_step, onset_weights,
@@ -38,7 +38,7 @@ __all__ = [
     "GateStream", "gate_stream_init", "gate_stream_step", "CausalGateNet",
     "VisualKNN", "fit_visual_knn", "visual_knn_detect",
     "StageExpert", "fit_stage_expert", "stage_expert_detect", "stage_output",
-    "expected_stages", "stage_targets", "hold_frames",
+    "expected_stages", "stage_targets", "hold_frames", "has_frame", "abstain_before_first_frame",
     "STAGES", "StageClassifier", "StageModel", "stage_classifier_init",
     "stage_classifier_apply", "stage_preprocess",
 ]

@@ -2,7 +2,8 @@
 
 Camera frames come at a lower rate than physics (``Episodes.frame_index`` says at
 which frame each was taken); an expert's per-image result is held until the next
-image (:func:`hold_frames`), so the decision at frame t uses no later image.
+image (:func:`hold_frames`), so the decision at frame t uses no later image. Before
+the first image a visual expert abstains (:func:`abstain_before_first_frame`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 from ivadjax._checks import check_episodes
 from ivadjax._types import Episodes
 
-__all__ = ["hold_frames", "episode_frames", "batched"]
+__all__ = ["hold_frames", "has_frame", "abstain_before_first_frame", "episode_frames",
+           "batched"]
 
 
 def episode_frames(episodes: Episodes, name: str = "episodes"):
@@ -38,15 +40,33 @@ def episode_frames(episodes: Episodes, name: str = "episodes"):
     return frames, np.asarray(episodes.frame_index)
 
 
-def hold_frames(values, frame_index, num_steps: int) -> np.ndarray:
+def hold_frames(values, frame_index, num_steps: int, fill=0) -> np.ndarray:
     """Per-image values ``[B, Tf, ...]`` to per-step values ``[B, T, ...]``.
 
-    Step t takes the latest image with ``frame_index <= t`` (the first image before
-    any was taken), so the result is causal.
+    Step t takes the latest image with ``frame_index <= t``; steps before the first
+    image get ``fill`` (no image has been taken yet, and a later one must not be
+    used), so the result is causal.
     """
     values = np.asarray(values)
     idx = np.searchsorted(np.asarray(frame_index), np.arange(num_steps), side="right") - 1
-    return values[:, np.clip(idx, 0, values.shape[1] - 1)]
+    out = values[:, np.clip(idx, 0, values.shape[1] - 1)]
+    out[:, idx < 0] = fill
+    return out
+
+
+def has_frame(frame_index, num_steps: int) -> np.ndarray:
+    """``[T]`` bool: a camera frame has been taken at or before step t."""
+    return np.arange(num_steps) >= np.asarray(frame_index)[0]
+
+
+def abstain_before_first_frame(out, frame_index, num_steps: int):
+    """An ``ExpertOutput [B, T]`` that abstains before the first camera frame:
+    score and eps 0, no anomaly, confidence 0 (so winner-takes-all follows the others)."""
+    import jax.numpy as jnp
+
+    ok = jnp.asarray(has_frame(frame_index, num_steps))[None]
+    return type(out)(score=jnp.where(ok, out.score, 0.0), eps=jnp.where(ok, out.eps, 0.0),
+                     pred=jnp.asarray(out.pred) & ok, conf=jnp.where(ok, out.conf, 0.0))
 
 
 def batched(fn: Callable, x, batch: int) -> np.ndarray:

@@ -18,7 +18,7 @@ import optax
 
 from ivadjax._checks import check_episodes, check_key, check_positive_int, check_range
 from ivadjax._types import Episodes, ExpertOutput
-from ivadjax.moe._frames import batched, episode_frames, hold_frames
+from ivadjax.moe._frames import abstain_before_first_frame, batched, episode_frames, hold_frames
 from ivadjax.moe._stage import StageModel, stage_classifier_apply, stage_classifier_init, stage_preprocess
 
 __all__ = ["StageExpert", "stage_targets", "expected_stages", "fit_stage_expert",
@@ -169,5 +169,6 @@ def stage_expert_detect(expert: StageExpert, episodes: Episodes) -> ExpertOutput
                             for i in range(0, len(x), 512)]).reshape(b, tf, 3)
     out = stage_output(probs, expected_stages(phase))
     fidx = np.asarray(episodes.frame_index)
-    return ExpertOutput(*(jnp.asarray(hold_frames(np.asarray(f), fidx, episodes.num_steps))
+    held = ExpertOutput(*(jnp.asarray(hold_frames(np.asarray(f), fidx, episodes.num_steps))
                           for f in out))
+    return abstain_before_first_frame(held, fidx, episodes.num_steps)

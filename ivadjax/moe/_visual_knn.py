@@ -17,7 +17,7 @@ from ivadjax import knn
 from ivadjax._checks import check_int, check_positive_int, check_range
 from ivadjax._confidence import confidence
 from ivadjax._types import Episodes, ExpertOutput
-from ivadjax.moe._frames import batched, episode_frames, hold_frames
+from ivadjax.moe._frames import abstain_before_first_frame, batched, episode_frames, hold_frames
 
 __all__ = ["VisualKNN", "fit_visual_knn", "visual_knn_detect"]
 
@@ -117,4 +117,5 @@ def visual_knn_detect(model: VisualKNN, backbone, episodes: Episodes,
                       batch=batch_size).reshape(b, tf)
     score = jnp.asarray(hold_frames(s, fidx, episodes.num_steps))
     eps = score / model.threshold
-    return ExpertOutput(score=score, eps=eps, pred=eps > 1.0, conf=confidence(eps, model.alpha))
+    out = ExpertOutput(score=score, eps=eps, pred=eps > 1.0, conf=confidence(eps, model.alpha))
+    return abstain_before_first_frame(out, fidx, episodes.num_steps)

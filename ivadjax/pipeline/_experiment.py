@@ -22,7 +22,8 @@ from ivadjax.pipeline import _evaluate as E
 from ivadjax.pipeline import _report as R
 from ivadjax.pipeline import _runs
 from ivadjax.pipeline._experts import Context, check_experts, get_expert, task_features
-from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
+from ivadjax.pipeline._fuse import (fit_experts, fit_fusion, fuse, gate_inputs, method_preds,
+                                    rescore_experts, scaled_models, score_experts, write_back)
 from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes, without_kind
 
 __all__ = ["run_experiment", "DEFAULT_SIZES", "select_gate"]
@@ -90,15 +91,14 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
                               "criterion": "mean of F1 and F1@50 on the validation split"}
 
 
-def _tradeoffs(scores, models, episodes, gate, context, window, scales):
+def _tradeoffs(scores, models, episodes, gate, window, scales):
     """Trade-off curves on ``episodes``: the gate's probability threshold, one common
-    scale on every expert's threshold for winner-takes-all, and each expert alone."""
+    scale on every expert's threshold for winner-takes-all, and each expert alone
+    (experts whose decision is not a threshold keep it)."""
     from ivadjax import moe
 
     def rescaled(s):
-        return {n: (get_expert(n).rescale(models[n], scores[n], episodes, context, s)
-                    if get_expert(n).rescale is not None else scores[n].output)
-                for n in scores}
+        return rescore_experts(scaled_models(models, scores, s), scores, episodes)
 
     curves = {}
     if gate is not None:
@@ -106,12 +106,12 @@ def _tradeoffs(scores, models, episodes, gate, context, window, scales):
         probs = np.clip(0.5 * np.asarray(scales), 1e-3, 0.999)
         curves["gate"] = E.tradeoff_curve(lambda p: prob > p, probs, episodes, window=window)
     curves["wta"] = E.tradeoff_curve(
-        lambda s: np.asarray(moe.winner_takes_all(list(rescaled(s).values()))[0]), scales,
-        episodes, window=window)
+        lambda s: np.asarray(moe.winner_takes_all([o.output for o in rescaled(s).values()])[0]),
+        scales, episodes, window=window)
     for n in scores:
-        if get_expert(n).rescale is not None:
-            curves[n] = E.tradeoff_curve(lambda s, n=n: np.asarray(rescaled(s)[n].pred), scales,
-                                         episodes, window=window)
+        if get_expert(n).calibrate is not None:
+            curves[n] = E.tradeoff_curve(lambda s, n=n: np.asarray(rescaled(s)[n].output.pred),
+                                         scales, episodes, window=window)
     return curves
 
 
@@ -199,13 +199,21 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     clock.lap("gate training", tag)
 
     test = splits["test"]
-    fused = fuse(scores["test"], test, gate)
+    calibrated, gate_wb = write_back(fitted, gate)
+    test_cal = rescore_experts(calibrated, scores["test"], test)
+    fused = method_preds(scores["test"], test_cal, test, gate_wb)
+    trained = fuse(scores["test"], test, gate)["preds"]["gate"]
     metrics = E.evaluate(fused["preds"], test, window=window)
     metrics["methods"] = list(fused["preds"])
     metrics["gate"]["selection"] = selection
     metrics["gate"]["train_history"] = {
         "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}
-    curves = _tradeoffs(scores["test"], fitted, test, gate, ctx, window, tradeoff_scales)
+    # the calibration moved into the experts decides as the trained gate did
+    metrics["gate"]["write_back_agreement"] = float(np.mean(trained == fused["preds"]["gate"]))
+    from ivadjax import moe
+
+    metrics["gate"]["calibration"] = moe.gate_calibration(gate)
+    curves = _tradeoffs(scores["test"], fitted, test, gate, window, tradeoff_scales)
     metrics["tradeoff"] = curves
     metrics["tradeoff_gate_below_wta"] = E.curve_below(curves["gate"], curves["wta"])
     clock.lap("evaluation", tag)
@@ -224,7 +232,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     _plots(tmp, test, fused, gate_inputs(scores["test"]))
     R.plot_tradeoff(os.path.join(tmp, "plots", "tradeoff.png"), curves, title=task)
     names = gate_inputs(scores["test"])
-    _runs.save_run(tmp, task=task, experts=fitted, gate=gate, context=ctx,
+    _runs.save_run(tmp, task=task, experts=calibrated, handset=fitted, gate=gate_wb, context=ctx,
                    backbone=None if bb is None else {"name": backbone, "weights": backbone_weights,
                                                       "input_size": backbone_input_size},
                    window=window, gate_inputs=names,
@@ -245,7 +253,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
 def _plots(folder, test, fused, names):
     from ivadjax import moe
 
-    shown = dict(fused["outputs"])
+    shown = {k: v for k, v in fused["outputs"].items() if not k.endswith("_calibrated")}
     g = fused["gate"]
     if g is not None:
         shown["gate"] = moe.ExpertOutput(score=g.prob, eps=g.prob / 0.5,

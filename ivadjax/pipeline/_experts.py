@@ -18,13 +18,14 @@ from __future__ import annotations
 from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax.numpy as jnp
+import numpy as np
 
 from ivadjax import gmm, moe
 from ivadjax._confidence import confidence
 from ivadjax._types import ExpertOutput
 
 __all__ = ["ExpertSpec", "ExpertScores", "Context", "register_expert", "expert_names",
-           "get_expert", "check_experts", "rescaled_output", "DEFAULT_FEATURES",
+           "get_expert", "check_experts", "DEFAULT_FEATURES",
            "task_features"]
 
 # GMR inputs (pose of the end effector relative to the object) and output
@@ -63,10 +64,23 @@ class ExpertScores(NamedTuple):
     Attributes:
         output: the expert's own decision.
         parts: ``{gate input name: ExpertOutput}``; the gate reads each part's ``eps``.
+        groups: ``{part: [B, T] int}``: the threshold group of every frame (for the GMR
+            expert: skill and active mixture component); ``None``: one group.
+        num_groups: ``{part: G}``; ``None``: one group each.
     """
 
     output: ExpertOutput
     parts: Mapping[str, ExpertOutput]
+    groups: Optional[Mapping[str, Any]] = None
+    num_groups: Optional[Mapping[str, int]] = None
+
+    def group_of(self, part: str, shape) -> Any:
+        if self.groups is None or part not in self.groups:
+            return np.zeros(shape, np.int32)
+        return np.asarray(self.groups[part], np.int32)
+
+    def groups_in(self, part: str) -> int:
+        return 1 if self.num_groups is None else int(self.num_groups.get(part, 1))
 
 
 class ExpertSpec(NamedTuple):
@@ -79,10 +93,13 @@ class ExpertSpec(NamedTuple):
         needs_frames: the expert reads camera frames.
         splits: the splits ``fit`` reads (a held-out anomaly kind is removed from
             those that contain anomalies).
-        rescale: ``(model, scores, episodes, context, scale) -> ExpertOutput``: the
-            expert's own output with every threshold multiplied by ``scale`` (for the
-            delay / false-alarm trade-off), or ``None`` for an expert whose decision
-            is not a threshold on ``eps`` (it then keeps its output).
+        calibrate: ``(model, scales, alpha) -> model``: the model with each part's
+            thresholds multiplied by ``scales[part]`` (``[G]``, one per group) and,
+            unless ``alpha`` is None, its confidence slope set to ``alpha``; ``None``
+            for an expert whose decision is not a threshold (it keeps its model).
+        rescore: ``(model, scores, episodes) -> ExpertScores``: the outputs the model
+            gives, recomputed from the raw ``score`` fields of earlier ``scores`` (same
+            values as scoring again, without running the expert again).
         accepts: the library functions whose keyword arguments ``fit`` passes on
             (unknown gin bindings are refused before a run starts); empty: anything.
     """
@@ -92,15 +109,20 @@ class ExpertSpec(NamedTuple):
     score: Callable
     needs_frames: bool = False
     splits: tuple = ()
-    rescale: Optional[Callable] = None
+    calibrate: Optional[Callable] = None
+    rescore: Optional[Callable] = None
     accepts: tuple = ()
 
 
-def rescaled_output(out: ExpertOutput, alpha, scale: float) -> ExpertOutput:
-    """``out`` with its threshold multiplied by ``scale``: ``eps / scale`` against 1,
-    and the eq. 5 confidence of slope ``alpha`` (broadcastable to the fields)."""
-    eps = jnp.asarray(out.eps) / scale
-    return ExpertOutput(score=out.score, eps=eps, pred=eps > 1.0, conf=confidence(eps, alpha))
+def _thresholded(score, threshold, alpha, valid=None) -> ExpertOutput:
+    """``eps = score / threshold``, anomaly above 1, eq. 5 confidence (0 where not valid)."""
+    eps = jnp.asarray(score) / threshold
+    out = ExpertOutput(score=jnp.asarray(score), eps=eps, pred=eps > 1.0,
+                       conf=confidence(eps, alpha))
+    if valid is None:
+        return out
+    return ExpertOutput(score=out.score, eps=jnp.where(valid, eps, 0.0), pred=out.pred & valid,
+                        conf=jnp.where(valid, out.conf, 0.0))
 
 
 # --- the built-in experts
@@ -116,48 +138,74 @@ def task_features(task: str, features: Optional[Mapping] = None) -> Mapping:
 
 
 def _fit_gmr(splits, *, key, context: Context, **params):
-
     spec = context.features
     return gmm.fit_skill_gmr(splits["demos"], inputs=spec["inputs"],
                              modalities=spec["modalities"], key=key, **params)
 
 
+def _gmr_groups(model, episodes, component):
+    """Group of a frame: ``skill * K + k`` (its skill and active component)."""
+    k = model.detectors.d_max.shape[-1]
+    return np.asarray(episodes.skill, np.int32) * k + np.asarray(component, np.int32)
+
+
 def _score_gmr(model, episodes, *, context: Context) -> ExpertScores:
+    fused, per, comp = gmm.skill_gmr_detect_all(model, episodes)
+    s, _, k = model.detectors.d_max.shape
+    group = _gmr_groups(model, episodes, comp)
+    names = [f"gmr_{m}" for m in per]
+    return ExpertScores(output=fused, parts=dict(zip(names, per.values())),
+                        groups={n: group for n in names}, num_groups={n: s * k for n in names})
 
-    fused, per = gmm.skill_gmr_detect_all(model, episodes)
-    return ExpertScores(output=fused, parts={f"gmr_{m}": o for m, o in per.items()})
+
+def _calibrate_gmr(model, scales, alpha):
+    det = model.detectors
+    s, m, k = det.d_max.shape
+    d_max = jnp.stack([det.d_max[:, i, :] * jnp.asarray(scales[f"gmr_{name}"]).reshape(s, k)
+                       for i, name in enumerate(det.modality_names)], axis=1)
+    new_alpha = det.alpha if alpha is None else jnp.full_like(det.alpha, alpha)
+    return model.replace(detectors=det.replace(d_max=d_max, alpha=new_alpha))
 
 
-def _rescale_gmr(model, scores: ExpertScores, episodes, context: Context, scale: float):
-
-    alpha = jnp.asarray(model.detectors.alpha)[jnp.asarray(episodes.skill)]  # [B, T]
-    parts = [rescaled_output(o, alpha, scale) for o in scores.parts.values()]
-    return gmm.fuse_modalities(ExpertOutput(*(jnp.stack(f) for f in zip(*parts))))
+def _rescore_gmr(model, scores: ExpertScores, episodes) -> ExpertScores:
+    det = model.detectors
+    s, m, k = det.d_max.shape
+    alpha = jnp.asarray(det.alpha)[jnp.asarray(episodes.skill)]  # [B, T]
+    parts = {}
+    for i, name in enumerate(det.modality_names):
+        part = f"gmr_{name}"
+        thr = det.d_max[:, i, :].reshape(s * k)[scores.group_of(part, alpha.shape)]
+        parts[part] = _thresholded(scores.parts[part].score, thr, alpha)
+    fused = gmm.fuse_modalities(ExpertOutput(*(jnp.stack(f) for f in zip(*parts.values()))))
+    return scores._replace(output=fused, parts=parts)
 
 
 def _fit_visual_knn(splits, *, key, context: Context, **params):
-
     del key  # the bank and its threshold are deterministic
     return moe.fit_visual_knn(splits["demos"], splits["calibration"], context.backbone, **params)
 
 
 def _score_visual_knn(model, episodes, *, context: Context) -> ExpertScores:
-
     out = moe.visual_knn_detect(model, context.backbone, episodes)
     return ExpertScores(output=out, parts={"visual_knn": out})
 
 
-def _rescale_visual_knn(model, scores: ExpertScores, episodes, context: Context, scale: float):
-    return rescaled_output(scores.output, model.alpha, scale)
+def _calibrate_visual_knn(model, scales, alpha):
+    return model.replace(threshold=model.threshold * float(np.asarray(scales["visual_knn"])[0]),
+                         alpha=model.alpha if alpha is None else jnp.asarray(alpha, jnp.float32))
+
+
+def _rescore_visual_knn(model, scores: ExpertScores, episodes) -> ExpertScores:
+    valid = jnp.asarray(moe.has_frame(episodes.frame_index, episodes.num_steps))[None]
+    out = _thresholded(scores.output.score, model.threshold, model.alpha, valid)
+    return scores._replace(output=out, parts={"visual_knn": out})
 
 
 def _fit_stage(splits, *, key, context: Context, **params):
-
     return moe.fit_stage_expert(splits["stage_train"], key=key, **params)
 
 
 def _score_stage(model, episodes, *, context: Context) -> ExpertScores:
-
     out = moe.stage_expert_detect(model, episodes)
     return ExpertScores(output=out, parts={"stage_classifier": out})
 
@@ -211,10 +259,11 @@ def check_experts(names: Sequence[str]) -> tuple:
 
 
 register_expert(ExpertSpec("gmr", _fit_gmr, _score_gmr, splits=("demos",),
-                           rescale=_rescale_gmr,
+                           calibrate=_calibrate_gmr, rescore=_rescore_gmr,
                            accepts=(gmm.fit_skill_gmr, gmm.fit_gmr_detector, gmm.fit_gmm)))
 register_expert(ExpertSpec("visual_knn", _fit_visual_knn, _score_visual_knn, needs_frames=True,
-                           splits=("demos", "calibration"), rescale=_rescale_visual_knn,
+                           splits=("demos", "calibration"), calibrate=_calibrate_visual_knn,
+                           rescore=_rescore_visual_knn,
                            accepts=(moe.fit_visual_knn,)))
 register_expert(ExpertSpec("stage_classifier", _fit_stage, _score_stage, needs_frames=True,
                            splits=("stage_train",), accepts=(moe.fit_stage_expert,)))

@@ -6,6 +6,10 @@
   needs no fitting).
 - :func:`fuse`: per-frame decisions of every method: the gate, winner-takes-all over
   the experts' own decisions (seed 002 eq. 11), and each expert alone.
+- :func:`write_back`: the gate's learned thresholds and slopes moved into the experts
+  (``calibrate``), and the gate left to apply only what an expert could not take.
+- :func:`rescore_experts`: the experts' outputs under new thresholds, from their raw
+  scores.
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ import numpy as np
 from ivadjax.pipeline._experts import Context, ExpertScores, check_experts, get_expert
 
 __all__ = ["fit_experts", "score_experts", "gate_inputs", "fit_fusion", "fuse",
-           "gate_features"]
+           "gate_features", "gate_groups", "write_back", "rescore_experts", "scaled_models",
+           "method_preds"]
 
 
 def fit_experts(splits: Mapping, names: Sequence[str], *, key, context: Context,
@@ -73,6 +78,18 @@ def gate_features(scores: Mapping[str, ExpertScores], names: Sequence[str]) -> n
     return np.stack([np.asarray(parts[n].eps, np.float32) for n in names], axis=-1)
 
 
+def gate_groups(scores: Mapping[str, ExpertScores], names: Sequence[str]):
+    """``(groups [B, T, E], num_groups [E], alpha_index [E])`` of the gate's inputs:
+    the threshold group of every frame, and one slope per expert."""
+    owner = {p: (i, s) for i, s in enumerate(scores.values()) for p in s.parts}
+    shape = np.shape(owner[names[0]][1].parts[names[0]].eps)
+    groups = np.stack([owner[n][1].group_of(n, shape) for n in names], axis=-1)
+    num = tuple(owner[n][1].groups_in(n) for n in names)
+    experts = [owner[n][0] for n in names]
+    rank = {e: j for j, e in enumerate(dict.fromkeys(experts))}
+    return groups, num, tuple(rank[e] for e in experts)
+
+
 def fit_fusion(scores: Mapping[str, ExpertScores], episodes, *, key,
                train_gate: Optional[Callable] = None, **gate_params):
     """Trains the learned gate on the experts' outputs over ``episodes``.
@@ -91,9 +108,11 @@ def fit_fusion(scores: Mapping[str, ExpertScores], episodes, *, key,
 
     train_gate = train_gate or moe.train_gate
     names = gate_inputs(scores)
+    groups, num_groups, alpha_index = gate_groups(scores, names)
     return train_gate(gate_features(scores, names), episodes.label, episodes.phase,
                       episodes.skill, key=key, expert_names=names,
-                      num_skills=len(episodes.skill_names), **gate_params)
+                      num_skills=len(episodes.skill_names), groups=groups,
+                      num_groups=num_groups, alpha_index=alpha_index, **gate_params)
 
 
 def fuse(scores: Mapping[str, ExpertScores], episodes, gate=None,
@@ -113,10 +132,99 @@ def fuse(scores: Mapping[str, ExpertScores], episodes, gate=None,
     g_out = None
     if gate is not None:
         names = tuple(names or gate.expert_names)
+        groups, _, _ = gate_groups(scores, names)
         g_out = moe.gate_predict(gate, gate_features(scores, names), episodes.phase,
-                                 episodes.skill)
+                                 episodes.skill, groups)
         preds["gate"] = np.asarray(g_out.pred)
     wta, _ = moe.winner_takes_all(list(outputs.values()))
     preds["wta"] = np.asarray(wta)
     preds.update({n: np.asarray(o.pred) for n, o in outputs.items()})
     return {"outputs": outputs, "parts": parts, "gate": g_out, "preds": preds}
+
+
+def write_back(models: Mapping, gate) -> tuple:
+    """Moves the gate's learned calibration into the experts.
+
+    Each expert with a ``calibrate`` takes, for each of its parts, the gate's learned
+    threshold scale per group and its learned slope; the returned gate no longer
+    scales those parts (its scale there is 1), so that the calibrated experts with
+    that gate decide exactly as the hand-set experts with the trained gate. Parts of
+    experts without ``calibrate`` (the stage classifier) keep their scale in the gate.
+
+    Returns:
+        ``(calibrated models, gate)``.
+    """
+    import jax.numpy as jnp
+
+    from ivadjax import moe
+
+    cal = moe.gate_calibration(gate)
+    names = list(gate.expert_names)
+    out = dict(models)
+    moved = []
+    for name, model in models.items():
+        spec = get_expert(name)
+        mine = [p for p in names if _owner(p, name)]
+        if spec.calibrate is None or not mine:
+            continue
+        scales = {p: np.asarray(cal[p]["threshold_scale"], np.float32) for p in mine}
+        out[name] = spec.calibrate(model, scales, cal[mine[0]]["alpha"])
+        moved += mine
+    log_scale = gate.params["log_scale"]
+    keep = jnp.asarray([n not in moved for n in names])[:, None]
+    new_gate = gate.replace(params={**gate.params,
+                                    "log_scale": jnp.where(keep, log_scale, 0.0)})
+    return out, new_gate
+
+
+def _owner(part: str, expert: str) -> bool:
+    return part == expert or part.startswith(f"{expert}_")
+
+
+def rescore_experts(models: Mapping, scores: Mapping[str, ExpertScores], episodes) -> dict:
+    """``scores`` recomputed under ``models``' thresholds (experts with ``rescore``)."""
+    return {n: (get_expert(n).rescore(models[n], s, episodes)
+                if get_expert(n).rescore is not None else s) for n, s in scores.items()}
+
+
+def scaled_models(models: Mapping, scores: Mapping[str, ExpertScores], scale: float) -> dict:
+    """Every threshold of every calibratable expert multiplied by ``scale``."""
+    out = dict(models)
+    for n, s in scores.items():
+        spec = get_expert(n)
+        if spec.calibrate is not None:
+            out[n] = spec.calibrate(models[n], {p: np.full(s.groups_in(p), scale, np.float32)
+                                                for p in s.parts}, None)
+    return out
+
+
+def method_preds(hand: Mapping[str, ExpertScores], calibrated: Mapping[str, ExpertScores],
+                 episodes, gate=None) -> dict:
+    """Every method's decisions, with the paper's hand-set and the learned thresholds.
+
+    Args:
+        hand: expert scores under the hand-set thresholds (eqs. 4 and 9-10).
+        calibrated: the same under the learned thresholds (:func:`write_back`).
+        episodes: the episodes.
+        gate: the written-back gate (it reads the calibrated scores).
+
+    Returns:
+        ``{"preds": {method: [B, T]}, "gate": GateOutput, "outputs": {...}}`` with
+        methods ``gate``, ``wta``, ``wta_calibrated``, then per expert ``NAME`` and,
+        for experts with learned thresholds, ``NAME_calibrated``.
+    """
+    h = fuse(hand, episodes)
+    c = fuse(calibrated, episodes, gate)
+    preds = {}
+    if gate is not None:
+        preds["gate"] = c["preds"]["gate"]
+    preds["wta"] = h["preds"]["wta"]
+    preds["wta_calibrated"] = c["preds"]["wta"]
+    outputs = {}
+    for n in hand:
+        preds[n] = h["preds"][n]
+        outputs[n] = h["outputs"][n]
+        if get_expert(n).calibrate is not None:
+            preds[f"{n}_calibrated"] = c["preds"][n]
+            outputs[f"{n}_calibrated"] = c["outputs"][n]
+    return {"preds": preds, "gate": c["gate"], "outputs": outputs}

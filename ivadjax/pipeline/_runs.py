@@ -4,8 +4,11 @@ A run folder holds::
 
     run.json               manifest: format version, task, expert order, gate inputs,
                            GMR features, backbone, filter window, results summary
-    models/EXPERT.npz      each fitted expert (``ivadjax/pipeline/_serialize.py``)
-    models/gate.npz        the learned gate
+    models/EXPERT.npz      each fitted expert with its learned calibration written
+                           back (``ivadjax/pipeline/_serialize.py``)
+    models/handset/EXPERT.npz  the same experts with the paper's hand-set thresholds
+    models/gate.npz        the learned gate (the calibration the experts took is no
+                           longer applied in it)
     expert_outputs/S.npz   every expert's per-frame outputs on split S, with labels
     metrics.json, table.md, plots/, operative_config.gin, log.txt (written by the
                            experiment and the command line)
@@ -40,9 +43,10 @@ class Run(NamedTuple):
     Attributes:
         path: the run folder.
         manifest: the contents of ``run.json``.
-        experts: ``{name: fitted model}`` in registry order.
+        experts: ``{name: fitted model}`` in registry order, calibrated.
         gate: the learned ``ivadjax.moe.Gate`` (or ``None``).
         context: the ``Context`` the experts were fitted with (backbone rebuilt).
+        handset: ``{name: model}`` with the hand-set thresholds (or ``None``).
     """
 
     path: str
@@ -50,6 +54,7 @@ class Run(NamedTuple):
     experts: Mapping[str, Any]
     gate: Any
     context: Any
+    handset: Optional[Mapping[str, Any]] = None
 
 
 def _json_safe(obj):
@@ -103,14 +108,16 @@ def finish_run_dir(tmp: str, out_dir: str) -> str:
 
 def save_run(run_dir: str, *, task: str, experts: Mapping[str, Any], gate, context,
              backbone: Optional[Mapping[str, Any]], window: int, gate_inputs,
+             handset: Optional[Mapping[str, Any]] = None,
              extra: Optional[Mapping[str, Any]] = None) -> None:
     """Writes the fitted parts and the manifest into ``run_dir`` (an existing folder).
 
     Args:
         run_dir: the folder (from :func:`prepare_run_dir`).
         task: the task's name.
-        experts: ``{name: fitted model}`` in registry order.
+        experts: ``{name: fitted model}`` in registry order (calibrated).
         gate: the learned gate (or ``None``).
+        handset: the experts with hand-set thresholds, if they differ.
         context: the experts' ``Context`` (its features are saved; the backbone is
             saved by name in ``backbone``).
         backbone: ``{"name", "weights", "input_size"}`` or ``None``.
@@ -125,13 +132,15 @@ def save_run(run_dir: str, *, task: str, experts: Mapping[str, Any], gate, conte
         save_tree(os.path.join(run_dir, "models", f"{name}.npz"), model)
     if gate is not None:
         save_tree(os.path.join(run_dir, "models", "gate.npz"), gate)
+    for name, model in (handset or {}).items():
+        save_tree(os.path.join(run_dir, "models", "handset", f"{name}.npz"), model)
     manifest = {
         "format": RUN_FORMAT, "ivadjax_version": __version__, "task": task,
         "experts": list(experts), "gate_inputs": list(gate_inputs),
         "features": {"inputs": list(context.features["inputs"]),
                      "modalities": {k: list(v) for k, v in context.features["modalities"].items()}},
         "backbone": dict(backbone) if backbone else None, "window": int(window),
-        "has_gate": gate is not None, **dict(extra or {}),
+        "has_gate": gate is not None, "handset": list(handset or {}), **dict(extra or {}),
     }
     write_json(os.path.join(run_dir, "run.json"), manifest)
 
@@ -168,6 +177,8 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
             raise ValueError(f"run {run_dir!r} lacks the fitted expert {name!r} ({p})")
         experts[name] = load_tree(p)
     gate = load_tree(os.path.join(run_dir, "models", "gate.npz")) if manifest["has_gate"] else None
+    handset = {n: load_tree(os.path.join(run_dir, "models", "handset", f"{n}.npz"))
+               for n in manifest.get("handset", [])}
     bb = manifest.get("backbone")
     if backbone is None and bb:
         from ivadjax import models
@@ -177,21 +188,28 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
     features = {"inputs": tuple(manifest["features"]["inputs"]),
                 "modalities": {k: tuple(v) for k, v in manifest["features"]["modalities"].items()}}
     ctx = Context(task=manifest["task"], features=features, backbone=backbone)
-    return Run(path=run_dir, manifest=manifest, experts=experts, gate=gate, context=ctx)
+    return Run(path=run_dir, manifest=manifest, experts=experts, gate=gate, context=ctx,
+               handset=handset or None)
 
 
 def score_run(run: Run, episodes) -> dict:
-    """Scores ``episodes`` with a loaded run.
+    """Scores ``episodes`` with a loaded run, every method as the experiment did.
+
+    The experts run once (calibrated); the hand-set outputs are recomputed from their
+    raw scores.
 
     Returns:
-        ``{"outputs": {expert: ExpertOutput}, "parts": {gate input: ExpertOutput},
-        "gate": GateOutput or None, "preds": {method: [B, T] raw decisions}}`` with
-        methods ``gate`` (if the run has one), ``wta`` and each expert.
+        ``{"scores": {expert: ExpertScores}, "gate": GateOutput or None,
+        "outputs": {...}, "preds": {method: [B, T] raw decisions}}`` with the methods
+        of :func:`ivadjax.pipeline.method_preds`.
     """
-    from ivadjax.pipeline._fuse import fuse, score_experts
+    from ivadjax.pipeline._fuse import method_preds, rescore_experts, score_experts
 
     scores = score_experts(run.experts, episodes, run.context)
-    return fuse(scores, episodes, run.gate, tuple(run.manifest["gate_inputs"]))
+    hand = rescore_experts({**run.experts, **(run.handset or {})}, scores, episodes)
+    out = method_preds(hand, scores, episodes, run.gate)
+    out["scores"] = scores
+    return out
 
 
 def save_expert_outputs(path: str, scores: Mapping[str, Any], episodes) -> None:
