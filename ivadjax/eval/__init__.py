@@ -21,9 +21,9 @@ from ivadjax.eval._visual_folder import evaluate_image_folder, heatmap_overlay  
 __all__ += ["evaluate_image_folder", "heatmap_overlay"]
 
 # Episode timelines (signals, phase, skill, labels, expert outputs).
-from ivadjax.eval._plots import plot_episode  # noqa: E402
+from ivadjax.eval._plots import plot_episode, plot_reliability  # noqa: E402
 
-__all__ += ["plot_episode"]
+__all__ += ["plot_episode", "plot_reliability"]
 
 # Frame-wise and event metrics, detection delay, majority post-filter (seed 002 §IV).
 from ivadjax.eval._frame_metrics import frame_metrics, majority_filter  # noqa: E402

@@ -10,7 +10,7 @@ from typing import Mapping, Optional, Sequence, Union
 
 import numpy as np
 
-__all__ = ["plot_episode"]
+__all__ = ["plot_episode", "plot_reliability"]
 
 _SKILL_COLORS = ("#dbe9f6", "#fde9d9", "#e2f0d9", "#ede1f5", "#fff2cc", "#e0e0e0")
 
@@ -137,6 +137,77 @@ def plot_episode(
         tax = tuple(getattr(episodes, "anomaly_taxonomy", ()) or ())
         title = f"episode {index}: {kind_name}" + (f" ({tax[kind]})" if kind < len(tax) and kind > 0 else "")
     axes[0].set_title(title, fontsize=10)
+    if path is not None:
+        fig.savefig(path, dpi=110)
+    return fig
+
+
+def plot_reliability(
+    curves: Mapping[str, tuple],
+    *,
+    num_bins: int = 10,
+    low: float = 0.0,
+    high: float = 1.0,
+    ax=None,
+    path: Optional[str] = None,
+    title: Optional[str] = None,
+):
+    """Reliability diagram: accuracy against confidence per bin, one curve per entry.
+
+    Bins are those of ``ivadjax.calib.reliability_bins`` (equal width over
+    ``[low, high]``); each curve's legend gives its expected calibration error,
+    ``ECE = sum_b (n_b / N) |accuracy_b - confidence_b|``. A perfectly calibrated
+    expert lies on the diagonal. A lower panel shows the share of frames per bin.
+
+    Args:
+        curves: ``{name: (conf[N], correct[N])}``, e.g. ``{"before": (...), "after": (...)}``
+            with ``correct = pred == label``.
+        num_bins, low, high: the confidence bins (eq. 5's confidences lie in [0.5, 1]).
+        ax: optional sequence of 2 axes (diagram, counts) to draw into.
+        path: if given, save the figure there.
+        title: figure title.
+
+    Returns:
+        The matplotlib ``Figure``.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from ivadjax.calib._confidence import expected_calibration_error, reliability_bins
+
+    if not isinstance(curves, Mapping) or not curves:
+        raise ValueError("curves must be a non-empty mapping {name: (conf, correct)}")
+    if ax is None:
+        fig = Figure(figsize=(5.0, 5.6), constrained_layout=True)
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(2, 1, sharex=True, gridspec_kw=dict(height_ratios=[3.0, 1.0]))
+    else:
+        axes = list(ax)
+        if len(axes) != 2:
+            raise ValueError(f"ax must be a sequence of 2 axes, got {len(axes)}")
+        fig = axes[0].figure
+    axes[0].plot([low, high], [low, high], "--", color="0.5", lw=1.0, label="calibrated")
+    width = (high - low) / num_bins
+    for i, (name, pair) in enumerate(curves.items()):
+        if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+            raise ValueError(f"curves[{name!r}] must be a pair (conf, correct)")
+        conf, correct = pair
+        b = reliability_bins(conf, correct, num_bins, low=low, high=high)
+        ece = expected_calibration_error(conf, correct, num_bins, low=low, high=high)
+        ok = b["count"] > 0
+        axes[0].plot(b["confidence"][ok], b["accuracy"][ok], "o-", ms=4, lw=1.4,
+                     label=f"{name} (ECE {ece:.3f})")
+        centers = b["edges"][:-1] + width * (i + 0.5) / len(curves)
+        axes[1].bar(centers, b["count"] / b["count"].sum(), width=width / len(curves),
+                    alpha=0.7, label=name)
+    axes[0].set_xlim(low, high)
+    axes[0].set_ylim(min(low, 0.0), 1.02)
+    axes[0].set_ylabel("accuracy")
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[0].grid(alpha=0.3)
+    axes[1].set_xlabel("confidence")
+    axes[1].set_ylabel("share of frames")
+    axes[0].set_title(title or "reliability diagram", fontsize=10)
     if path is not None:
         fig.savefig(path, dpi=110)
     return fig

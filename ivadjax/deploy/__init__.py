@@ -1,0 +1,71 @@
+"""Runtime for exported detectors, without jax: numpy (and onnxruntime for an ONNX export).
+
+``load(path)`` reads a file written by ``ivadjax.export.export_detector`` (ROS 2 YAML,
+JSON, npz, or an ONNX folder), checks its format version and content hash, and returns a
+runtime whose ``score(x_in[N, I], x_out[N, O])`` gives ``.score``, ``.eps``, ``.pred``,
+``.conf`` (numpy ``[N]``) with the same decisions as ``ivadjax.gmm.gmr_detect``.
+
+Example:
+    >>> import ivadjax.deploy
+    >>> rt = ivadjax.deploy.load("detector.yaml")          # doctest: +SKIP
+    >>> out = rt.score(x_in, x_out)                         # doctest: +SKIP
+    >>> out.pred, out.conf                                  # doctest: +SKIP
+
+This package must never import jax, flax or a jax-importing ivadjax sub-package.
+"""
+
+from __future__ import annotations
+
+import os
+
+from ivadjax.deploy._format import FORMAT_VERSION, FORMATS, FormatError, read_any
+from ivadjax.deploy._runtime import (GMRRuntime, OnnxGMRRuntime, RuntimeOutput, SkillGMRRuntime,
+                                     confidence)
+
+__all__ = ["load", "GMRRuntime", "SkillGMRRuntime", "OnnxGMRRuntime", "RuntimeOutput", "FormatError",
+           "FORMAT_VERSION", "FORMATS", "confidence"]
+
+
+def load(path, *, format: str | None = None, backend: str = "auto", **overrides):
+    """Loads an exported detector.
+
+    Args:
+        path: a ``.yaml`` (ROS 2 parameters), ``.json`` or ``.npz`` file, or an ONNX export
+            folder (``model.onnx`` + ``detector.json``).
+        format: ``"ros2" | "json" | "npz" | "onnx"``; default from the path.
+        backend: ``"auto"`` (ONNX Runtime for an ONNX folder, numpy otherwise),
+            ``"numpy"`` or ``"onnx"`` (the latter only for an ONNX folder).
+        **overrides: operator parameters to set on top of the file's (``thresholds``
+            ``[M, K]``, ``alpha``, ``false_alarm_rate``), e.g. from ROS 2 node parameters.
+
+    Returns:
+        ``GMRRuntime`` (numpy) or ``OnnxGMRRuntime`` for a GMR detector;
+        ``SkillGMRRuntime`` (``score(x_in, x_out, skill)``) for a per-skill one.
+
+    Raises:
+        FormatError: newer format version, truncated or edited file (content hash
+            mismatch), inconsistent shapes. The message names the problem.
+        FileNotFoundError: nothing at ``path``.
+    """
+    if backend not in ("auto", "numpy", "onnx"):
+        raise ValueError(f"backend must be 'auto', 'numpy' or 'onnx', got {backend!r}")
+    doc = read_any(os.fspath(path), format)
+    kind = doc["manifest"].get("kind")
+    if kind not in ("gmr", "skill_gmr"):
+        raise FormatError(f"{path}: unsupported detector kind {kind!r}")
+    if kind == "skill_gmr":
+        if backend == "onnx":
+            raise ValueError("per-skill exports have no ONNX graph; use backend='numpy'")
+        rt = SkillGMRRuntime(doc["manifest"], doc["parameters"], doc["arrays"],
+                             node_name=doc["node_name"], source=os.fspath(path))
+        return rt.with_parameters(**overrides) if overrides else rt
+    use_onnx = backend == "onnx" or (backend == "auto" and doc["format"] == "onnx")
+    if use_onnx and doc["onnx_path"] is None:
+        raise ValueError(f"backend='onnx' needs an ONNX export folder; {path!r} is {doc['format']}")
+    kw = dict(node_name=doc["node_name"], source=os.fspath(path))
+    if use_onnx:
+        rt = OnnxGMRRuntime(doc["manifest"], doc["parameters"], doc["arrays"],
+                            onnx_path=doc["onnx_path"], **kw)
+    else:
+        rt = GMRRuntime(doc["manifest"], doc["parameters"], doc["arrays"], **kw)
+    return rt.with_parameters(**overrides) if overrides else rt
