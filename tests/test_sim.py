@@ -19,6 +19,7 @@ from ivadjax import sim  # noqa: E402
 from ivadjax.sim import _pour, _registry  # noqa: E402
 
 BOX_KINDS = ("none", "missed_box", "locked_slide", "push_free", "pull_contact")
+PACKAGED = {"box_grasp", "pour", "patrol", "patrol_shifted"}  # the registered tasks
 POUR_KINDS = ("none", "spill_overshoot", "spill_push", "empty")
 
 
@@ -28,6 +29,18 @@ def _by_kind(ep, name):
 
 def _col(ep, name):
     return np.asarray(ep.features[..., ep.feature_index(name)])
+
+
+def _durations(phase, skill, num_skills):
+    """Frames per skill of one episode, read from its phase and skill rows: skill ``k``
+    runs from its first frame to the first frame where its phase reaches 1 (the last
+    skill is followed by a hold at phase 1)."""
+    out = []
+    for k in range(num_skills):
+        idx = np.flatnonzero(skill == k)
+        end = idx[np.argmax(phase[idx] >= 1.0 - 1e-6)]
+        out.append(int(end - idx[0] + 1))
+    return np.array(out)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +64,7 @@ def pour_eps():
 
 
 def test_task_registry_and_names():
-    assert set(sim.task_names()) == {"box_grasp", "pour"}
+    assert set(sim.task_names()) == PACKAGED
     for name, kinds in (("box_grasp", BOX_KINDS), ("pour", POUR_KINDS)):
         task = sim.make_task(name)
         assert task.anomaly_names == kinds and task.anomaly_names[0] == "none"
@@ -59,7 +72,8 @@ def test_task_registry_and_names():
         tax = task.anomaly_taxonomy
         assert set(tax) == set(kinds) and tax["none"] == "none"
         assert all(tax[k] in sim.TAXONOMY for k in kinds[1:])
-        assert task.num_frames == sum(task.skill_frames) > 100
+        # T is the longest possible execution: every skill at its longest (+20 %).
+        assert task.num_frames == sum(hi for _, hi in task.skill_frame_range) > sum(task.skill_frames) > 100
 
 
 def test_make_task_errors_list_choices():
@@ -92,15 +106,16 @@ def test_register_task_variant(registry):
     assert isinstance(base.spec, sim.TaskSpec)
     spec = base.spec._replace(skill_durations=[2.0, 1.6, 1.0, 1.6])  # a list is stored as a tuple
     sim.register_task("box_grasp_slow", spec)
-    assert set(sim.task_names()) == {"box_grasp", "box_grasp_slow", "pour"}
+    assert set(sim.task_names()) == PACKAGED | {"box_grasp_slow"}
     slow = sim.make_task("box_grasp_slow", image_size=32)
-    assert slow.skill_durations == (2.0, 1.6, 1.0, 1.6) and slow.num_frames == 100 + 80 + 50 + 80
+    assert slow.skill_durations == (2.0, 1.6, 1.0, 1.6) and slow.skill_frames == (100, 80, 50, 80)
+    assert slow.num_frames == 120 + 96 + 60 + 96  # the longest execution, each skill +20 %
     assert slow.anomaly_names == base.anomaly_names and slow != base and hash(slow) != hash(base)
     with pytest.raises(ValueError, match="overwrite=True"):
         sim.register_task("box_grasp_slow", spec)
     sim.register_task("box_grasp_slow", base.spec, overwrite=True)
     assert sim.make_task("box_grasp_slow").num_frames == base.num_frames
-    assert slow.num_frames == 310  # a task made before the overwrite keeps its spec
+    assert slow.num_frames == 372  # a task made before the overwrite keeps its spec
 
 
 @pytest.mark.slow
@@ -185,6 +200,10 @@ def _bad_calls():
         "override-scale": ("anomaly_scale", lambda: sim.make_task("pour", anomaly_scale=0)),
         "override-type": ("control_dt", lambda: sim.make_task("pour", control_dt="fast")),
         "override-durations": ("skill_durations", lambda: sim.make_task("pour", skill_durations=(1.2, 1.2, 1.4, 0.05))),
+        "override-jitter": ("duration_jitter", lambda: sim.make_task("box_grasp", duration_jitter=0.6)),
+        "override-jitter-negative": ("duration_jitter", lambda: sim.make_task("box_grasp", duration_jitter=-0.1)),
+        "override-jitter-randomize": ("duration_jitter", lambda: sim.make_task("box_grasp", randomize=3.0)),
+        "register-jitter": ("duration_jitter", lambda: sim.register_task("mine", spec()._replace(duration_jitter=0.7))),
         "register-duplicate": ("already registered", lambda: sim.register_task("box_grasp", spec())),
         "register-name": ("name", lambda: sim.register_task("", spec())),
         "register-spec": ("spec", lambda: sim.register_task("mine", "box_grasp")),
@@ -202,7 +221,7 @@ def _bad_calls():
 def test_bad_arguments_raise_value_error(registry, match, call):
     with pytest.raises(ValueError, match=match):
         call()
-    assert set(registry) == {"box_grasp", "pour"}  # a rejected spec is not registered
+    assert set(registry) == PACKAGED  # a rejected spec is not registered
 
 
 # ---- DMP (eqs. 6-8) --------------------------------------------------------------------
@@ -227,12 +246,50 @@ def test_dmp_reproduces_demonstration_and_generalises():
 
 
 def test_phase_is_normalised_per_skill(box_task):
-    phase, skill = sim.phase_and_skill(box_task)
+    phase, skill = sim.phase_and_skill(box_task)  # the nominal durations
     assert phase.shape == skill.shape == (box_task.num_frames,)
     assert np.all((phase >= 0) & (phase <= 1 + 1e-6))
+    n = sum(box_task.skill_frames)
     for k in range(4):
-        p = phase[skill == k]
+        p = phase[:n][skill[:n] == k]
+        assert len(p) == box_task.skill_frames[k]
         assert np.all(np.diff(p) > 0) and p[-1] == pytest.approx(1.0, abs=1e-5) and p[0] < 0.15
+    # After the last skill the episode holds still: phase 1, the last skill.
+    assert np.all(phase[n:] == 1.0) and np.all(skill[n:] == 3)
+    # One episode's own durations, and a batch of them.
+    frames = np.array([[60, 70, 35, 72], [84, 48, 48, 50]])
+    ph, sk = sim.phase_and_skill(box_task, frames)
+    assert ph.shape == sk.shape == (2, box_task.num_frames)
+    for b in range(2):
+        np.testing.assert_array_equal(_durations(ph[b], sk[b], 4), frames[b])
+    np.testing.assert_array_equal(sim.phase_and_skill(box_task, frames[1])[1], sk[1])
+    for bad in (np.array([60, 70, 35]), np.array([60.0, 70, 35, 72]), np.array([0, 70, 35, 72]),
+                np.array([84, 72, 48, 73])):
+        with pytest.raises(ValueError, match="skill_frames"):
+            sim.phase_and_skill(box_task, bad)
+
+
+def test_integrate_skills_chains_and_rescales_dmps():
+    dt, n = 0.02, 40
+    u = np.linspace(0.0, 1.0, n + 1)
+    mj = 10 * u**3 - 15 * u**4 + 6 * u**5
+    demos = [np.stack([0.2 * mj + 0.03 * np.sin(np.pi * u) ** 2, -0.1 * mj], -1).astype(np.float32),
+             np.stack([0.2 + 0.1 * mj, -0.1 + 0.05 * mj], -1).astype(np.float32)]
+    dmps = [sim.fit_dmp(d, dt) for d in demos]
+    goals = np.stack([d[-1] for d in demos])
+    # Nominal frames: the same as integrate_dmp per skill, chained, then a hold.
+    ys = np.asarray(sim.integrate_skills(dmps, demos[0][0], goals, np.array([n, n]), 2 * n + 10, dt))
+    first = sim.integrate_dmp(dmps[0], demos[0][0], goals[0], n + 1, dt).y
+    second = sim.integrate_dmp(dmps[1], first[-1], goals[1], n + 1, dt).y
+    ref = np.concatenate([np.asarray(first[1:]), np.asarray(second[1:])])
+    np.testing.assert_allclose(ys[: 2 * n], ref, atol=1e-5)
+    np.testing.assert_array_equal(ys[2 * n:], np.repeat(ys[2 * n - 1: 2 * n], 10, axis=0))
+    # Twice the frames: the same path at half the speed (tau is the skill's duration).
+    slow = np.asarray(sim.integrate_skills(dmps[:1], demos[0][0], goals[:1], np.array([2 * n]), 2 * n, dt))
+    np.testing.assert_allclose(slow[1::2], ys[:n], atol=2e-3)
+    assert np.abs(slow[1::2] - ys[:n]).max() < 0.1 * np.abs(ys[:n] - ys[:1]).max()
+    with pytest.raises(ValueError, match="frames"):
+        sim.integrate_skills(dmps, demos[0][0], goals, np.array([n]), 2 * n, dt)
 
 
 # ---- label rule --------------------------------------------------------------------------
@@ -305,8 +362,9 @@ def test_normal_episodes_unlabelled_and_varied(box_eps):
     # Randomisation: the two normal episodes differ, but both press on the ledge.
     x = np.asarray(ep.features)[normal]
     assert np.abs(x[0] - x[1]).max() > 1e-3
-    push = np.asarray(ep.skill[0]) == 1
-    assert np.all(_col(ep, "force_z")[normal][:, push].min(axis=1) < -8.0)
+    skill = np.asarray(ep.skill)  # each episode's own timing
+    fz = _col(ep, "force_z")
+    assert all(fz[i, skill[i] == 1].min() < -8.0 for i in normal)
 
 
 @pytest.mark.parametrize("kind", BOX_KINDS[1:])
@@ -332,12 +390,12 @@ def test_box_anomalies_show_in_signals(box_eps):
     ep = box_eps
     fz, ez = _col(ep, "force_z"), _col(ep, "ee_z")
     normal = _by_kind(ep, "none")
-    skill = np.asarray(ep.skill[0])
+    skill = np.asarray(ep.skill)  # [B, T]: each episode's own timing
     # missed_box: no contact force ever builds up (only the tool weight, ~2.5 N, and noise).
     for i in _by_kind(ep, "missed_box"):
         assert fz[i].min() > 0.5 and fz[normal].min() < -8.0
         # ... and the first labelled frame is where the normal twins touch the ledge.
-        assert skill[int(np.argmax(np.asarray(ep.label[i])))] == 1
+        assert skill[i, int(np.argmax(np.asarray(ep.label[i])))] == 1
     # locked_slide: after the onset the gripper stays higher than in normal episodes.
     for i in _by_kind(ep, "locked_slide"):
         after = np.arange(int(ep.onset[i]) + 25, ep.num_steps)
@@ -345,7 +403,7 @@ def test_box_anomalies_show_in_signals(box_eps):
     # push_free: labelled during the approach, in free space (no contact force).
     for i in _by_kind(ep, "push_free"):
         lab = np.asarray(ep.label[i])
-        assert np.all(skill[lab] <= 1)
+        assert np.all(skill[i, lab] <= 1)
     # pull_contact: the pull acts on the sensor body, so the wrist force leaves the normal
     # band while labelled (the hand's force must balance the pull as well as the contact).
     for i in _by_kind(ep, "pull_contact"):
@@ -378,6 +436,115 @@ def test_jitted_helpers_compile_once_per_task(box_task, box_eps):
     sim.rollout(box_task, jax.random.PRNGKey(5), 3, backend="native")
     sim.rollout(box_task, jax.random.PRNGKey(6), 13, anomalies=("push_free",), backend="native")
     assert [f._cache_size() for f in fns] == before
+
+
+# ---- timing: no timing prior (docs/sim.md, "Timing") ----------------------------------------
+
+# Onset windows per timed anomaly kind, as documented: (first skill, fraction) to
+# (last skill, fraction) of the episode's own skills.
+ONSET_WINDOWS = {
+    ("box_grasp", "locked_slide"): ((1, 0.1), (1, 0.5)),
+    ("box_grasp", "push_free"): ((0, 0.1), (0, 0.65)),
+    ("box_grasp", "pull_contact"): ((1, 0.55), (2, 0.5)),
+    ("pour", "spill_overshoot"): ((1, 0.0), (1, 0.5)),
+    ("pour", "spill_push"): ((2, 0.05), (2, 0.4)),
+}
+MIN_ONSET_PHASE_STD = 0.1  # documented: the phase at onset spreads at least this much
+
+
+def _planned_timing(task, kind: str, n: int = 64, seed: int = 0):
+    """Onsets ``[n]`` and skill frames ``[n, S]`` of ``n`` episodes of one kind, from the
+    planner alone (no physics)."""
+    from ivadjax.sim import _rollout
+
+    keys = _rollout._stack_keys(jax.random.PRNGKey(seed), n)
+    an_keys = _rollout._stack_keys(jax.random.PRNGKey(seed + 1), n)
+    kinds = jnp.full(n, task.anomaly_names.index(kind), jnp.int32)
+    _, (onset, frames) = _rollout._plan_fn(task)(keys, an_keys, kinds, jnp.ones(n, bool))
+    return np.asarray(onset), np.asarray(frames)
+
+
+def test_skill_durations_vary_within_documented_range(box_task, box_eps):
+    ep = box_eps
+    phase, skill = np.asarray(ep.phase), np.asarray(ep.skill)
+    nominal = np.array(box_task.skill_frames)
+    frames = np.stack([_durations(phase[i], skill[i], 4) for i in range(len(phase))])  # [B, S]
+    # Within +-20 % of the nominal durations (rounded to frames), the documented range.
+    lo, hi = np.array(box_task.skill_frame_range).T
+    np.testing.assert_array_equal(lo, np.round(0.8 * nominal))
+    np.testing.assert_array_equal(hi, np.round(1.2 * nominal))
+    assert np.all((frames >= lo) & (frames <= hi)), frames
+    # Each skill's duration differs between episodes, independently of the others.
+    assert all(len(np.unique(frames[:, k])) >= 5 for k in range(4)), frames
+    assert np.abs(np.corrcoef(frames.T)[np.triu_indices(4, 1)]).max() < 0.95
+    # The phase follows each episode's own durations; after the last skill it holds at 1
+    # and so does the robot (the targets hold the last skill's end).
+    ref_phase, ref_skill = sim.phase_and_skill(box_task, frames)
+    np.testing.assert_allclose(phase, ref_phase, atol=1e-6)
+    np.testing.assert_array_equal(skill, ref_skill)
+    x = _col(ep, "ee_x")
+    for i in range(len(phase)):
+        end = frames[i].sum()
+        assert np.all(phase[i, end:] == 1.0) and np.all(skill[i, end:] == 3)
+        if box_task.num_frames - end >= 10:
+            assert np.ptp(x[i, end + 5:]) < 5e-3  # still, up to noise (0.5 mm)
+
+
+@pytest.mark.parametrize("task_name, kind", list(ONSET_WINDOWS))
+def test_onsets_vary_within_documented_windows(task_name, kind):
+    task = sim.make_task(task_name)
+    onset, frames = _planned_timing(task, kind)
+    phase, skill = sim.phase_and_skill(task, frames)
+    rows = np.arange(len(onset))
+    starts = np.cumsum(frames, axis=1) - frames
+    k = skill[rows, onset]
+    frac = (onset - starts[rows, k]) / frames[rows, k]  # fraction of its skill at the onset
+    (k0, f0), (k1, f1) = ONSET_WINDOWS[(task_name, kind)]
+    slack = 1.0 / frames[rows, k]  # onsets are whole frames
+    after_first = (k > k0) | ((k == k0) & (frac >= f0 - slack))
+    before_last = (k < k1) | ((k == k1) & (frac <= f1 + slack))
+    assert np.all(after_first & before_last), (k, frac)
+    on_phase = phase[rows, onset]
+    assert len(np.unique(onset)) > 20 and on_phase.std() > MIN_ONSET_PHASE_STD, on_phase.std()
+    # The onset frames are spread too, not only their phase (durations vary).
+    assert onset.std() > 2.0
+
+
+def test_onset_phase_carries_little_information(box_task):
+    # End to end: 64 locked_slide episodes; the phase at Episodes.onset is spread.
+    ep = sim.rollout(box_task, jax.random.PRNGKey(21), 64, anomalies=("locked_slide",), backend="native")
+    onset = np.asarray(ep.onset)
+    on_phase = np.asarray(ep.phase)[np.arange(64), onset]
+    assert np.all(np.asarray(ep.skill)[np.arange(64), onset] == 1)
+    assert on_phase.std() > MIN_ONSET_PHASE_STD, on_phase.std()
+    lab = np.asarray(ep.label)
+    assert lab.any(axis=1).all()  # every injected anomaly is labelled ...
+    assert np.all(np.argmax(lab, axis=1) >= onset)  # ... from its onset on
+
+
+def test_zero_jitter_gives_fixed_timing():
+    from ivadjax.sim import _kit, _timing
+
+    # randomize = 0 (nominal episodes) fixes the durations as well.
+    nominal = sim.make_task("box_grasp", randomize=0.0)
+    assert nominal.timing_jitter == 0.0 and nominal.num_frames == 230
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    drawn = jax.vmap(lambda k: _timing.sample_skill_frames(nominal, k))(keys)
+    np.testing.assert_array_equal(np.asarray(drawn), np.tile(nominal.skill_frames, (8, 1)))
+    # duration_jitter = 0, end to end through the planner.
+    task = sim.make_task("box_grasp", duration_jitter=0.0)
+    assert task.num_frames == sum(task.skill_frames) == 230
+    onset, frames = _planned_timing(task, "locked_slide", n=16)
+    np.testing.assert_array_equal(frames, np.tile(task.skill_frames, (16, 1)))
+    _, skill = sim.phase_and_skill(task, frames)
+    bounds = np.flatnonzero(np.diff(skill, axis=1).any(axis=0)) + 1
+    np.testing.assert_array_equal(bounds, np.cumsum(task.skill_frames)[:-1])  # the same in every episode
+    # The onset is drawn as before, on the nominal timeline (one window, other draws).
+    from ivadjax.sim import _rollout
+
+    an_keys = _rollout._stack_keys(jax.random.PRNGKey(1), 16)
+    draws = jax.vmap(lambda k: _kit.uniform_draws(k, 8)[0])(an_keys)
+    np.testing.assert_array_equal(onset, np.asarray(_kit.frame_in_skill(task, 1, 0.1, 0.5, draws)))
 
 
 # ---- backends agree --------------------------------------------------------------------------
@@ -419,14 +586,13 @@ def test_pour_episodes_and_labels(pour_eps):
     # empty: the wrist feels no liquid weight while the container is upright (~2.6 N less).
     fz = _col(ep, "force_z")
     e = _by_kind(ep, "empty")[0]
-    upright = np.asarray(ep.skill[0]) == 0
-    assert fz[normal, upright].mean() - fz[e, upright].mean() > 1.0
+    skill = np.asarray(ep.skill)  # each episode's own timing
+    assert fz[normal, skill[normal] == 0].mean() - fz[e, skill[e] == 0].mean() > 1.0
     assert lab[e, 0]
     # spill_overshoot: the container pours from beyond the cup (goals 10-16 cm further).
     x = _col(ep, "ee_x")
     o = _by_kind(ep, "spill_overshoot")[0]
-    pouring = np.asarray(ep.skill[0]) == 2
-    assert x[o, pouring].mean() > x[normal, pouring].mean() + 0.07
+    assert x[o, skill[o] == 2].mean() > x[normal, skill[normal] == 2].mean() + 0.07
 
 
 @pytest.mark.slow

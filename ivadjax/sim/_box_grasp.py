@@ -15,9 +15,11 @@ planned for):
 
 Anomalies: ``missed_box`` (the box stands 10-15 cm further away than planned, so the
 pad never touches it), ``locked_slide`` (the ``z`` actuator freezes at its current
-target during ``push_down``), ``push_free`` (a 20-35 N push on the gripper for
-0.3-0.6 s during ``approach``), ``pull_contact`` (a 20-35 N pull away from the ledge
-for 0.3-0.5 s late in ``push_down``).
+target 10-50 % into ``push_down``), ``push_free`` (a 20-35 N push on the gripper for
+0.3-0.6 s, starting 10-65 % into ``approach``), ``pull_contact`` (a 20-35 N pull away
+from the ledge for 0.3-0.5 s, starting between 55 % into ``push_down`` and 50 % into
+``lock``, while the pad is in contact). Onsets are fractions of the episode's own
+skills, whose durations vary per episode (``duration_jitter``; docs/sim.md, "Timing").
 
 The module defines the task's :class:`~ivadjax.sim.TaskSpec` as ``SPEC``, built from the
 task kit (``_kit.py``); ``_registry.py`` registers it. It imports only the spec and the kit.
@@ -75,8 +77,8 @@ def sample_anomaly(task, key, kind) -> dict:
     s = task.anomaly_scale
     u = kit.uniform_draws(key, 8)
     lock_onset = kit.frame_in_skill(task, 1, 0.1, 0.5, u[0])
-    push_onset = kit.frame_in_skill(task, 0, 0.15, 0.6, u[1])
-    pull_onset = kit.frame_in_skill(task, 1, 0.55, 0.8, u[2])
+    push_onset = kit.frame_in_skill(task, 0, 0.1, 0.65, u[1])
+    pull_onset = kit.frame_in_window(task, (1, 0.55), (2, 0.5), u[2])  # in contact
     phi = 2 * jnp.pi * u[3]
     push_dir = kit.unit(jnp.array([jnp.cos(phi), jnp.sin(phi), 0.5 * (2 * u[4] - 1)]))
     pull_dir = kit.unit(jnp.array([-0.3 * u[5], 0.0, 1.0]))
@@ -95,7 +97,7 @@ def plan(task, dmps, ep: dict, an: dict, kind, active) -> kit.Plan:
     T = task.num_frames
     offset = kit.object_offset(ep["object_xy"])
     start, goals = kit.start_and_goals(WAYPOINTS, ep)
-    ctrl = kit.chain_skills(task, dmps, start, goals) + offset  # [T, 4] world
+    ctrl = kit.chain_skills(task, dmps, start, goals, ep["skill_frames"]) + offset  # [T, 4] world
     on = kit.injected(active, an)
     # locked_slide: the z actuator keeps the target it had at the onset.
     frozen = ctrl[jnp.clip(an["onset"], 0, T - 1), 2]
@@ -156,4 +158,5 @@ SPEC = TaskSpec(
     xml=XML,
     force_body="ft",
     max_chunk=32768,
+    duration_jitter=0.2,  # skill durations vary +-20 % per episode (no timing prior)
 )

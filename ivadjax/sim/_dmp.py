@@ -16,8 +16,11 @@ the goal::
 
 ``fit_dmp`` learns ``w`` from one demonstration by locally weighted regression of the
 target forcing term ``f_d = tau^2 y'' - a_z (b_z (g - y) - tau y')``; ``integrate_dmp``
-integrates eqs. 6-7 with semi-implicit Euler steps and eq. 8 exactly. Both are pure functions
-of arrays and can be ``jax.vmap``-ed over episodes.
+integrates eqs. 6-7 with semi-implicit Euler steps and eq. 8 exactly. ``integrate_skills``
+chains several fitted DMPs, each run for a (possibly traced) number of frames: the
+duration enters as the temporal scale ``tau`` of eqs. 6-8, so a DMP fitted on a nominal
+demonstration replays it faster or slower. All are pure functions of arrays and can be
+``jax.vmap``-ed over episodes.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-__all__ = ["DMP", "DMPTrajectory", "fit_dmp", "integrate_dmp", "dmp_phase"]
+__all__ = ["DMP", "DMPTrajectory", "fit_dmp", "integrate_dmp", "integrate_skills", "dmp_phase"]
 
 
 @flax.struct.dataclass
@@ -195,3 +198,90 @@ def integrate_dmp(
     init = (y0, jnp.zeros_like(y0), jnp.ones((), jnp.float32))
     _, (y, yd, s) = jax.lax.scan(frame, init, None, length=num_frames)
     return DMPTrajectory(y, yd, s)
+
+
+def integrate_skills(
+    dmps,
+    y0: jax.Array,
+    goals: jax.Array,
+    frames: jax.Array,
+    num_frames: int,
+    dt: float,
+    *,
+    substeps: int = 10,
+    goal_shift: jax.Array | None = None,
+) -> jax.Array:
+    """Integrate skills one after the other, each for its own number of frames.
+
+    Skill ``k`` starts at rest (``z = 0``, ``s = 1``) where skill ``k - 1`` ended and
+    runs for ``frames[k]`` frames with the temporal scale ``tau_k = frames[k] * dt``
+    (eqs. 6-8 with ``tau_k`` in place of the fitted ``tau``: the same path, replayed
+    over another duration). Frames after the last skill hold its final position.
+    With ``frames[k]`` equal to each DMP's fitted duration this is
+    :func:`integrate_dmp` per skill, chained.
+
+    Args:
+        dmps: ``S`` fitted :class:`DMP` for the same ``D`` dofs, basis size and gains.
+        y0: ``[D]`` start of the first skill.
+        goals: ``[S, D]`` goal of each skill.
+        frames: ``[S]`` int frames per skill, each at least 1 (may be traced).
+        num_frames: number ``T`` of output frames (static), at least ``sum(frames)``.
+        dt: frame period in seconds.
+        substeps: Euler steps per frame.
+        goal_shift: optional ``[T, D]`` offset added to the active skill's goal during
+            each frame (a goal that changes mid-skill), None for none.
+
+    Returns:
+        ``[T, D]`` positions, frame ``t`` holding the position after ``t + 1`` periods.
+    """
+    dmps = tuple(dmps)
+    S = len(dmps)
+    y0 = jnp.asarray(y0, jnp.float32)
+    goals = jnp.asarray(goals, jnp.float32)
+    if goals.shape != (S,) + y0.shape:
+        raise ValueError(f"goals must have shape {(S,) + y0.shape}, got {goals.shape}")
+    if jnp.shape(frames) != (S,):
+        raise ValueError(f"frames must have shape ({S},), got {jnp.shape(frames)}")
+    if goal_shift is None:
+        goal_shift = jnp.zeros((num_frames,) + y0.shape, jnp.float32)
+    elif goal_shift.shape != (num_frames,) + y0.shape:
+        raise ValueError(f"goal_shift must have shape {(num_frames,) + y0.shape}, got {goal_shift.shape}")
+    a_z, b_z, a_s = dmps[0].a_z, dmps[0].b_z, dmps[0].a_s
+    if any((d.a_z, d.b_z, d.a_s) != (a_z, b_z, a_s) for d in dmps):
+        raise ValueError("dmps must share the gains a_z, b_z, a_s")
+    weights = jnp.stack([d.weights for d in dmps])  # [S, N, D]
+    centers = jnp.stack([d.centers for d in dmps])  # [S, N]
+    widths = jnp.stack([d.widths for d in dmps])  # [S, N]
+    frames = jnp.asarray(frames, jnp.int32)
+    ends = jnp.cumsum(frames)  # [S]
+    starts = ends - frames
+    h = dt / substeps
+
+    def frame(carry, inputs):
+        y, z, s = carry
+        t, shift = inputs
+        k = jnp.sum(t >= ends)  # active skill; S once every skill has ended
+        active = k < S
+        k = jnp.minimum(k, S - 1)
+        tau = frames[k].astype(jnp.float32) * dt
+        fresh = t == starts[k]  # the skill's first frame: it starts at rest
+        z = jnp.where(fresh, 0.0, z)
+        s = jnp.where(fresh, 1.0, s)
+        goal = goals[k] + shift
+        w, c, wd = weights[k], centers[k], widths[k]
+        decay = jnp.exp(-a_s * h / tau)  # eq. 8, exact over one Euler step
+
+        def euler(state, _):
+            yy, zz, ss = state
+            f = ss * (_basis(ss, c, wd) @ w)
+            zz = zz + h * (a_z * (b_z * (goal - yy) - zz) + f) / tau
+            yy = yy + h * zz / tau
+            return (yy, zz, ss * decay), None
+
+        (y1, z1, s1), _ = jax.lax.scan(euler, (y, z, s), None, length=substeps)
+        y, z, s = (jnp.where(active, new, old) for new, old in ((y1, y), (z1, z), (s1, s)))
+        return (y, z, s), y
+
+    init = (y0, jnp.zeros_like(y0), jnp.ones((), jnp.float32))
+    _, ys = jax.lax.scan(frame, init, (jnp.arange(num_frames), goal_shift))
+    return ys

@@ -12,7 +12,7 @@ function of arrays or of the model file; the pieces follow the order of a job:
   :data:`MASSES`, :data:`GAINS`), and :func:`randomised_fields` to apply them to the
   model;
 * **anomaly parameters**: :func:`uniform_draws`, :func:`frame_in_skill`,
-  :func:`seconds_to_frames`, :func:`unit`, :func:`onset_by_kind`, :func:`injected`;
+  :func:`frame_in_window`, :func:`seconds_to_frames`, :func:`unit`, :func:`onset_by_kind`, :func:`injected`;
 * **plan**: :func:`start_and_goals` and :func:`chain_skills` (the DMP skill loop),
   :func:`object_offset`, :func:`object_mocap`, :func:`force_window`, :func:`make_plan`;
 * **observation**: :func:`pose_and_force`;
@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from ivadjax.sim._dmp import integrate_dmp
+from ivadjax.sim._dmp import integrate_skills
 from ivadjax.sim._model import Plan, Signals, load_model, model_defaults
 
 __all__ = [
@@ -53,6 +53,7 @@ __all__ = [
     "randomised_fields",
     "uniform_draws",
     "frame_in_skill",
+    "frame_in_window",
     "seconds_to_frames",
     "unit",
     "onset_by_kind",
@@ -229,10 +230,30 @@ def uniform_draws(key: jax.Array, n: int) -> list:
 
 
 def frame_in_skill(task, skill: int, lo: float, hi: float, u: jax.Array) -> jax.Array:
-    """The int32 frame at fraction ``lo + (hi - lo) u`` of skill ``skill``."""
+    """The int32 frame at fraction ``lo + (hi - lo) u`` of skill ``skill``.
+
+    A frame of the task's nominal timeline (``task.skill_frames``); the rollout moves
+    an anomaly's onset onto the episode's own timeline (same skill, same fraction).
+    """
     starts = np.concatenate([[0], np.cumsum(task.skill_frames)])
     n = task.skill_frames[skill]
     return (starts[skill] + jnp.floor((lo + (hi - lo) * u) * n)).astype(jnp.int32)
+
+
+def frame_in_window(task, first: tuple, last: tuple, u: jax.Array) -> jax.Array:
+    """The int32 frame at fraction ``u`` of a window that may span several skills.
+
+    The window runs from ``first = (skill, fraction)`` to ``last = (skill, fraction)``
+    on the task's nominal timeline, e.g. ``((1, 0.55), (2, 0.6))``: from 55 % into
+    skill 1 to 60 % into skill 2. Like :func:`frame_in_skill`, the rollout moves the
+    frame onto the episode's own timeline.
+    """
+    starts = np.concatenate([[0], np.cumsum(task.skill_frames)])
+    a = starts[first[0]] + first[1] * task.skill_frames[first[0]]
+    b = starts[last[0]] + last[1] * task.skill_frames[last[0]]
+    if not b >= a:
+        raise ValueError(f"last {last} must not come before first {first}")
+    return jnp.floor(a + (b - a) * u).astype(jnp.int32)
 
 
 def seconds_to_frames(task, seconds: jax.Array) -> jax.Array:
@@ -267,27 +288,27 @@ def start_and_goals(waypoints: np.ndarray, ep: dict) -> tuple[jax.Array, jax.Arr
     return jnp.asarray(waypoints[0]) + ep["start"], jnp.asarray(waypoints[1:]) + ep["goal_off"]
 
 
-def chain_skills(task, dmps: Sequence, start: jax.Array, goals: jax.Array) -> jax.Array:
+def chain_skills(task, dmps: Sequence, start: jax.Array, goals: jax.Array, frames: jax.Array, *,
+                 goal_shift: jax.Array | None = None) -> jax.Array:
     """Integrate the skills' DMPs one after the other (seed 002, eqs. 6-8).
 
-    Each skill starts where the previous one ended and runs for its ``skill_frames``.
+    Each skill starts where the previous one ended and runs for the episode's own
+    number of frames (``ep["skill_frames"]``, its duration the DMP's ``tau``); after
+    the last skill the targets hold its end until frame ``task.num_frames - 1``.
 
     Args:
         task: the :class:`~ivadjax.sim.Task`.
         dmps: one fitted :class:`~ivadjax.sim.DMP` per skill.
         start: ``[D]`` start of the first skill.
         goals: ``[S, D]`` goal of each skill.
+        frames: ``[S]`` int32 control frames per skill of this episode.
+        goal_shift: optional ``[T, D]`` offset added to the active skill's goal per frame.
 
     Returns:
         ``[T, D]`` targets, frame ``t`` holding the target after ``t + 1`` control periods.
     """
-    y = start
-    parts = []
-    for k, (dmp, n) in enumerate(zip(dmps, task.skill_frames)):
-        traj = integrate_dmp(dmp, y, goals[k], n + 1, task.control_dt)
-        parts.append(traj.y[1:])
-        y = traj.y[-1]
-    return jnp.concatenate(parts, axis=0)
+    return integrate_skills(dmps, start, goals, frames, task.num_frames, task.control_dt,
+                            goal_shift=goal_shift)
 
 
 def object_offset(xy: jax.Array, size: int = 4) -> jax.Array:

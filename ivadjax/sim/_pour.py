@@ -11,10 +11,11 @@ the cup is a static (mocap) body. Skills, each a DMP in the cup frame:
 3. ``pour``: tilt further and hold while the liquid runs out,
 4. ``retract``: turn upright and move back.
 
-Anomalies: ``spill_overshoot`` (from ``tilt`` on, the goals lie 10-16 cm beyond the
-cup, so the liquid lands outside it), ``spill_push`` (a 50-70 N push away from the cup
-for 0.6-0.9 s early in ``pour``), ``empty`` (the container holds no liquid; the spheres
-lie outside the scene).
+Anomalies: ``spill_overshoot`` (from a moment 0-50 % into ``tilt`` on, the goals lie
+10-16 cm beyond the cup, so the liquid lands outside it), ``spill_push`` (a 50-70 N push
+away from the cup for 0.6-0.9 s, starting 5-40 % into ``pour``), ``empty`` (the
+container holds no liquid; the spheres lie outside the scene). Onsets are fractions of
+the episode's own skills, whose durations vary per episode (``duration_jitter``).
 
 The module defines the task's :class:`~ivadjax.sim.TaskSpec` as ``SPEC``, built from the
 task kit (``_kit.py``); ``_registry.py`` registers it. It imports only the spec and the kit.
@@ -77,12 +78,13 @@ def sample_anomaly(task, key, kind) -> dict:
     """Anomaly parameters; ``kind`` is a traced index into the anomaly names."""
     s = task.anomaly_scale
     u = kit.uniform_draws(key, 6)
-    push_onset = kit.frame_in_skill(task, 2, 0.15, 0.35, u[0])
+    push_onset = kit.frame_in_skill(task, 2, 0.05, 0.4, u[0])
+    overshoot_onset = kit.frame_in_skill(task, 1, 0.0, 0.5, u[0])  # u[0]: one kind at a time
     side = jnp.where(u[1] < 0.5, -1.0, 1.0)
     push_dir = kit.unit(jnp.array([-1.0, side * (0.3 + 0.5 * u[2]), 0.0]))
     mag = s * (50.0 + 20.0 * u[3])
     return dict(
-        onset=kit.onset_by_kind(kind, [int(task.skill_frames[0]), push_onset, 0]),
+        onset=kit.onset_by_kind(kind, [overshoot_onset, push_onset, 0]),
         force=jnp.where(kind == 2, mag * push_dir, 0.0),
         length=jnp.where(kind == 2, kit.seconds_to_frames(task, 0.6 + 0.3 * u[4]), 0),
         overshoot=jnp.where(kind == 1, s * (0.10 + 0.06 * u[5]), 0.0),
@@ -94,9 +96,11 @@ def plan(task, dmps, ep: dict, an: dict, kind, active) -> kit.Plan:
     on = kit.injected(active, an)
     offset = kit.object_offset(ep["object_xy"])
     start, goals = kit.start_and_goals(WAYPOINTS, ep)
-    # spill_overshoot: from the tilt on, every goal lies beyond the cup.
-    goals = goals.at[1:, 0].add(jnp.where(on & (kind == 1), an["overshoot"], 0.0))
-    ctrl = kit.chain_skills(task, dmps, start, goals) + offset  # [T, 4] world
+    # spill_overshoot: from the onset on, every goal lies beyond the cup.
+    T = task.num_frames
+    late = on & (kind == 1) & (jnp.arange(T) >= an["onset"])
+    shift = jnp.zeros((T, 4)).at[:, 0].set(jnp.where(late, an["overshoot"], 0.0))
+    ctrl = kit.chain_skills(task, dmps, start, goals, ep["skill_frames"], goal_shift=shift) + offset
     force = kit.force_window(task.num_frames, on & (kind == 2), an)
     start = start + offset
     # Drops fill the container around its start pose, or lie in a far reservoir (empty).
@@ -177,4 +181,5 @@ SPEC = TaskSpec(
     xml=XML,
     force_body="bottle",
     max_chunk=4096,
+    duration_jitter=0.2,  # skill durations vary +-20 % per episode (no timing prior)
 )

@@ -13,6 +13,7 @@ from typing import Any
 
 from ivadjax._checks import check_choice, check_int, check_positive_int, check_range
 from ivadjax.sim import _box_grasp, _pour
+from ivadjax.sim import _patrol
 from ivadjax.sim._model import body_id, load_model
 from ivadjax.sim._spec import TAXONOMY, Task, TaskSpec
 
@@ -49,7 +50,7 @@ def register_task(name: str, spec: TaskSpec, *, overwrite: bool = False) -> None
 
         spec = sim.make_task("box_grasp").spec._replace(skill_durations=(2.0, 1.6, 1.0, 1.6))
         sim.register_task("box_grasp_slow", spec)
-        task = sim.make_task("box_grasp_slow")  # 310 control frames instead of 230
+        task = sim.make_task("box_grasp_slow")  # 310 nominal control frames instead of 230
 
     A new task is a module that builds its spec from the task kit
     (``ivadjax/sim/_kit.py``), as ``ivadjax/sim/_box_grasp.py`` does.
@@ -108,7 +109,9 @@ def _checked_spec(spec: TaskSpec) -> TaskSpec:
     for f in ("xml", "force_body"):
         if not isinstance(getattr(spec, f), str):
             raise ValueError(f"spec.{f} must be a string, got {getattr(spec, f)!r}")
-    return spec._replace(max_chunk=check_positive_int("spec.max_chunk", spec.max_chunk))
+    return spec._replace(max_chunk=check_positive_int("spec.max_chunk", spec.max_chunk),
+                         duration_jitter=check_range("spec.duration_jitter", spec.duration_jitter,
+                                                     low=0.0, high=0.5))
 
 
 def make_task(name: str, **overrides: Any) -> Task:
@@ -132,7 +135,8 @@ def make_task(name: str, **overrides: Any) -> Task:
     fields = [f.name for f in dataclasses.fields(Task) if f.name not in _FIXED]
     for key in overrides:
         check_choice("make_task setting", key, fields)
-    task = dataclasses.replace(Task(name, spec, skill_durations=spec.skill_durations), **overrides)
+    task = Task(name, spec, skill_durations=spec.skill_durations, duration_jitter=spec.duration_jitter)
+    task = dataclasses.replace(task, **overrides)
     return _validated(task)
 
 
@@ -164,6 +168,10 @@ def _validated(task: Task) -> Task:
     durations = tuple(
         check_range(f"skill_durations[{i}] (at least 5 control frames)", d, low=5 * control_dt)
         for i, d in enumerate(durations))
+    jitter = check_range("duration_jitter", task.duration_jitter, low=0.0, high=0.5)
+    randomize = check_range("randomize", task.randomize, low=0.0)
+    if jitter * randomize > 0.5:
+        raise ValueError(f"duration_jitter * randomize must be at most 0.5, got {jitter} * {randomize}")
     cams = [model.camera(i).name for i in range(model.ncam)]
     if body_id(model, spec.force_body) < 0:
         raise ValueError(f"spec.force_body {spec.force_body!r} is not a body of {spec.xml}")
@@ -173,7 +181,8 @@ def _validated(task: Task) -> Task:
         control_dt=control_dt,
         substeps=substeps,
         normal_fraction=check_range("normal_fraction", task.normal_fraction, low=0.0, high=1.0),
-        randomize=check_range("randomize", task.randomize, low=0.0),
+        duration_jitter=jitter,
+        randomize=randomize,
         sensor_noise=check_range("sensor_noise", task.sensor_noise, low=0.0),
         anomaly_scale=check_range("anomaly_scale", task.anomaly_scale, low=0.0, low_open=True),
         label_tolerance=check_range("label_tolerance", task.label_tolerance, low=0.0),
@@ -186,3 +195,5 @@ def _validated(task: Task) -> Task:
 # The packaged tasks: one direction, the task modules never import this registry.
 for _name, _module in (("box_grasp", _box_grasp), ("pour", _pour)):
     register_task(_name, _module.SPEC)
+for _name, _spec in (("patrol", _patrol.SPEC), ("patrol_shifted", _patrol.SHIFTED_SPEC)):
+    register_task(_name, _spec)

@@ -3,9 +3,10 @@
 Pipeline (each step a pure function of arrays, vmapped over jobs at the edge):
 
 1. the anomaly kind of every episode is fixed by ``anomalies`` and the key;
-2. per episode, randomisation and anomaly parameters are drawn from
+2. per episode, randomisation, skill durations and anomaly parameters are drawn from
    ``fold_in(key, episode index)`` (so an episode does not depend on the batch size,
-   up to float32 rounding where the compiled chunk shape changes);
+   up to float32 rounding where the compiled chunk shape changes); the anomaly's
+   onset moves onto the episode's own timeline (``_timing``);
 3. jobs = the episodes plus one nominal twin per anomalous episode (right after it,
    always in the same chunk, i.e. the same simulator call);
 4. a planner integrates the skills' DMPs (seed 002, eqs. 6-8) into open-loop actuator
@@ -26,8 +27,8 @@ import numpy as np
 
 from ivadjax._checks import check_choice, check_key, check_positive_int
 from ivadjax._types import Episodes
-from ivadjax.sim import _labels
-from ivadjax.sim._dmp import dmp_phase, fit_dmp
+from ivadjax.sim import _labels, _timing
+from ivadjax.sim._dmp import fit_dmp
 from ivadjax.sim._model import Signals
 from ivadjax.sim._spec import Task
 
@@ -42,35 +43,62 @@ def fit_skill_dmps(task: Task) -> tuple:
     return tuple(fit_dmp(jnp.asarray(d), task.control_dt) for d in task.spec.demos(task))
 
 
-def phase_and_skill(task: Task) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame normalised DMP phase ``[T]`` and skill index ``[T]``.
+def phase_and_skill(task: Task, skill_frames=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame normalised DMP phase and skill index of episodes with given timing.
 
     The DMP phase ``s`` decays from 1 at the start of a skill to ``exp(-a_s)`` at its
     end (eq. 8). It is reported normalised and increasing:
-    ``phase = (1 - s) / (1 - exp(-a_s))``, 0 at the skill's start, 1 at its end.
+    ``phase = (1 - s) / (1 - exp(-a_s))``, 0 at the skill's start, 1 at its end. Frames
+    after the last skill (an episode shorter than ``task.num_frames``) keep phase 1 and
+    the last skill.
+
+    Args:
+        task: the :class:`~ivadjax.sim.Task`.
+        skill_frames: ``[S]`` or ``[B, S]`` control frames per skill of one or ``B``
+            episodes; None for the nominal durations (``task.skill_frames``). An
+            episode's own can be read back from ``Episodes.skill`` and ``phase``: each
+            skill ends at its first frame with phase 1 (the last one before the hold).
+
+    Returns:
+        float32 phase and int32 skill, ``[T]`` or ``[B, T]`` (numpy).
+
+    Raises:
+        ValueError: ``skill_frames`` is not ``[S]`` / ``[B, S]`` integers of at least 1
+            frame each that fit in ``task.num_frames``.
     """
-    phases, skills = [], []
-    for k, (dmp, n) in enumerate(zip(fit_skill_dmps(task), task.skill_frames)):
-        # Frame j of a skill holds the target reached after j + 1 control periods.
-        t = (np.arange(n) + 1) * task.control_dt
-        s = np.asarray(dmp_phase(jnp.asarray(t), dmp.tau, dmp.a_s))
-        s_end = np.exp(-dmp.a_s * (n * task.control_dt) / dmp.tau)
-        phases.append((1.0 - s) / (1.0 - s_end))
-        skills.append(np.full(n, k, np.int32))
-    return np.concatenate(phases).astype(np.float32), np.concatenate(skills)
+    S, T = len(task.skill_names), task.num_frames
+    frames = np.asarray(task.skill_frames if skill_frames is None else skill_frames)
+    if frames.ndim not in (1, 2) or frames.shape[-1] != S or not np.issubdtype(frames.dtype, np.integer):
+        raise ValueError(f"skill_frames must be integers of shape [{S}] or [B, {S}], got "
+                         f"{frames.dtype} {frames.shape}")
+    if frames.size and (frames.min() < 1 or frames.sum(axis=-1).max() > T):
+        raise ValueError(f"skill_frames must be at least 1 per skill and sum to at most "
+                         f"task.num_frames = {T}, got {frames.tolist()}")
+    a_s = [dmp.a_s for dmp in fit_skill_dmps(task)]
+    return _timing.phase_and_skill_of(frames, T, a_s)
 
 
 @functools.lru_cache(maxsize=None)
 def _plan_fn(task: Task):
+    """Jitted over jobs: ``(ep_key, an_key, kind, active) -> (Plan, (onset, skill_frames))``."""
     spec = task.spec
     dmps = fit_skill_dmps(task)
 
     def one(ep_key, an_key, kind, active):
-        ep = spec.sample_episode(task, ep_key)
-        an = spec.sample_anomaly(task, an_key, kind)
-        return spec.plan(task, dmps, ep, an, kind, active), an["onset"]
+        ep = _episode(task, ep_key)
+        an = dict(spec.sample_anomaly(task, an_key, kind))
+        # Onsets are drawn on the nominal timeline; this episode runs on its own.
+        an["onset"] = _timing.to_episode_frame(task, an["onset"], ep["skill_frames"])
+        return spec.plan(task, dmps, ep, an, kind, active), (an["onset"], ep["skill_frames"])
 
     return jax.jit(jax.vmap(one))
+
+
+def _episode(task: Task, ep_key) -> dict:
+    """One episode's randomisation, with its own skill frames (``"skill_frames"`` ``[S]``)."""
+    ep = dict(task.spec.sample_episode(task, ep_key))
+    ep["skill_frames"] = _timing.sample_skill_frames(task, _timing.timing_key(ep_key))
+    return ep
 
 
 @functools.lru_cache(maxsize=None)
@@ -78,7 +106,7 @@ def _observe_fn(task: Task):
     spec = task.spec
 
     def one(ep_key, sig):
-        ep = spec.sample_episode(task, ep_key)
+        ep = _episode(task, ep_key)
         return spec.observe(task, ep, sig), spec.truth(task, ep, sig)
 
     return jax.jit(jax.vmap(one))
@@ -184,6 +212,10 @@ def rollout(
 ) -> Episodes:
     """Simulate ``num_episodes`` labelled executions of ``task``.
 
+    Every episode draws its own skill durations (``task.duration_jitter``) and anomaly
+    onset; ``T = task.num_frames`` is the longest execution, and ``phase`` and ``skill``
+    follow each episode's own timing (a hold at phase 1 after its last skill).
+
     Args:
         task: from :func:`~ivadjax.sim.make_task`.
         key: a ``jax.random`` key; the same key gives bit-identical episodes (for a
@@ -259,6 +291,7 @@ def rollout(
     features = np.empty((B, T, len(spec.feature_names)), np.float32)
     label = np.empty((B, T), bool)
     onset = np.empty((B,), np.int32)
+    skill_frames = np.empty((B, len(spec.skill_names)), np.int32)
     qpos_frames, mocap_frames = [], []
 
     plan_fn, observe_fn, finish_fn = _plan_fn(task), _observe_fn(task), _finish_fn(task)
@@ -272,7 +305,7 @@ def rollout(
         n, ne = len(idx), e1 - e0
         pad = _pad(idx, C)  # padded with the last job; results beyond n are dropped
         e = job_ep[pad]
-        plans, job_onset = plan_fn(ep_keys[e], an_keys[e], jnp.asarray(kinds[e]), jnp.asarray(job_active[pad]))
+        plans, (job_onset, job_frames) = plan_fn(ep_keys[e], an_keys[e], jnp.asarray(kinds[e]), jnp.asarray(job_active[pad]))
         if backend == "native":
             host = {k: np.asarray(v)[:n] for k, v in plans._asdict().items()}
             sig = nb.simulate(task, host, nthread=nthread)
@@ -289,15 +322,16 @@ def rollout(
             jnp.asarray(_pad(twin_row, C)), jnp.asarray(kinds[ep_pad]), noise_keys[ep_pad],
         )
         features[e0:e1], label[e0:e1], onset[e0:e1] = np.asarray(f)[:ne], np.asarray(lab)[:ne], np.asarray(on)[:ne]
+        skill_frames[e0:e1] = np.asarray(job_frames)[ep_row]
         if render:
             qpos_frames.append(np.asarray(sig.qpos)[ep_row][:, frame_index])
             mocap_frames.append(np.asarray(plans.mocap_pos)[ep_row])
 
-    phase, skill = phase_and_skill(task)
+    phase, skill = phase_and_skill(task, skill_frames)  # [B, T] each, the episodes' own timing
     out = dict(
         features=features,
-        phase=np.broadcast_to(phase, (B, T)).copy(),
-        skill=np.broadcast_to(skill, (B, T)).copy(),
+        phase=phase,
+        skill=skill,
         label=label,
         anomaly=kinds,
         onset=onset,

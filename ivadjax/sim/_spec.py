@@ -31,8 +31,14 @@ class TaskSpec(NamedTuple):
     The data fields are tuples; the callables are pure functions of arrays that
     :func:`~ivadjax.sim.rollout` traces under ``jax.jit`` and ``jax.vmap`` (one job at a
     time, no batch axis). ``ep`` is the dict of one episode's randomisation
-    (``sample_episode``), ``an`` the dict of its anomaly parameters (``sample_anomaly``,
-    with an int ``"onset"``: the first anomalous frame, -1 for none); ``kind`` is the
+    (``sample_episode``), to which the rollout adds ``ep["skill_frames"]``: the
+    episode's own int32 ``[S]`` control frames per skill (see :attr:`Task.skill_frame_range`),
+    which ``plan`` passes to :func:`~ivadjax.sim._kit.chain_skills`. ``an`` is the dict of
+    its anomaly parameters (``sample_anomaly``, with an int ``"onset"``: the first
+    anomalous frame, -1 for none). ``sample_anomaly`` draws the onset on the task's
+    nominal timeline (``task.skill_frames``, as :func:`~ivadjax.sim._kit.frame_in_skill`
+    gives it); before ``plan`` sees it, the rollout moves it onto the episode's own
+    timeline (the same skill, the same fraction of it). ``kind`` is the
     traced index into ``anomaly_names``; ``sig`` holds the recorded
     :class:`~ivadjax.sim._model.Signals` of the job. See ``ivadjax/sim/_box_grasp.py``
     for a complete example and ``ivadjax/sim/_kit.py`` for the shared building blocks.
@@ -41,7 +47,8 @@ class TaskSpec(NamedTuple):
 
     Attributes:
         skill_names: ``[S]`` names of the skills, in execution order.
-        skill_durations: ``[S]`` default seconds per skill.
+        skill_durations: ``[S]`` default nominal seconds per skill (each episode scales
+            them, see :attr:`Task.duration_jitter`).
         demos: ``(task) -> list`` of one ``[T_k + 1, D]`` demonstration per skill.
         sample_episode: ``(task, key) -> dict`` of the episode's randomisation.
         anomaly_names: ``[A]`` anomaly kinds; the first must be ``"none"``.
@@ -62,6 +69,8 @@ class TaskSpec(NamedTuple):
         xml: MJCF file, a name in ``ivadjax/sim/assets/`` or a path to a file.
         force_body: body that the plan's external force acts on.
         max_chunk: MJX jobs per compiled call on an accelerator.
+        duration_jitter: default :attr:`Task.duration_jitter` of the task (0: every
+            episode runs the nominal durations).
     """
 
     # skills
@@ -90,6 +99,8 @@ class TaskSpec(NamedTuple):
     xml: str
     force_body: str
     max_chunk: int = 4096
+    # timing
+    duration_jitter: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +110,12 @@ class Task:
     Attributes:
         name: registered task name (e.g. ``"box_grasp"`` or ``"pour"``).
         spec: the task's :class:`TaskSpec` (as registered when the task was made).
-        skill_durations: seconds per skill, in ``skill_names`` order.
+        skill_durations: nominal seconds per skill, in ``skill_names`` order.
+        duration_jitter: per episode, each skill lasts its nominal duration times an
+            independent factor ``1 + duration_jitter * randomize * U(-1, 1)`` (rounded to
+            control frames); 0 (or ``randomize = 0``) gives the nominal durations in
+            every episode. ``duration_jitter * randomize`` is at most 0.5. The default
+            is the spec's (0.2 for ``box_grasp`` and ``pour``).
         control_dt: seconds between control frames (the episode's ``dt``).
         substeps: physics steps per control frame (``control_dt / substeps`` must
             equal the MJCF timestep, 4 ms).
@@ -117,6 +133,7 @@ class Task:
     name: str
     spec: TaskSpec = dataclasses.field(repr=False)
     skill_durations: tuple = ()
+    duration_jitter: float = 0.0
     control_dt: float = 0.02
     substeps: int = 5
     normal_fraction: float = 0.5
@@ -152,13 +169,37 @@ class Task:
 
     @property
     def skill_frames(self) -> tuple[int, ...]:
-        """Control frames per skill."""
+        """Nominal control frames per skill (the durations of ``skill_durations``)."""
         return tuple(int(round(d / self.control_dt)) for d in self.skill_durations)
 
     @property
+    def timing_jitter(self) -> float:
+        """Half width ``j`` of the per-episode duration factors ``U(1 - j, 1 + j)``."""
+        return float(self.duration_jitter) * float(self.randomize)
+
+    @property
+    def skill_frame_range(self) -> tuple[tuple[int, int], ...]:
+        """``(shortest, longest)`` control frames per skill over all episodes.
+
+        ``round((1 -+ j) * d / control_dt)`` for nominal duration ``d`` and
+        ``j = timing_jitter``; both equal ``skill_frames`` when ``j = 0``.
+        """
+        j = self.timing_jitter
+        return tuple(
+            (int(round((1.0 - j) * d / self.control_dt)), int(round((1.0 + j) * d / self.control_dt)))
+            for d in self.skill_durations
+        )
+
+    @property
     def num_frames(self) -> int:
-        """Control frames ``T`` per episode."""
-        return sum(self.skill_frames)
+        """Control frames ``T`` per episode: the longest possible execution.
+
+        The sum of the longest skill durations (``skill_frame_range``); an episode
+        whose skills end earlier holds still at the end of its last skill (phase 1,
+        the last skill) until frame ``T - 1``. With ``timing_jitter = 0`` this is
+        ``sum(skill_frames)``.
+        """
+        return sum(hi for _, hi in self.skill_frame_range)
 
     @property
     def physics_dt(self) -> float:
