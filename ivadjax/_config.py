@@ -20,13 +20,15 @@ include it); bindings on the command line: ``--gin-param 'train_gate.hidden = 32
 from __future__ import annotations
 
 import inspect
+import logging
 import os
 from typing import Sequence
 
 import gin
 
 __all__ = ["parse", "experiments_dir", "experiment", "run_experiment", "train_gate",
-           "expert_fits", "operative_config", "bound_task"]
+           "expert_fits", "operative_config", "bound_task", "bound_arguments",
+           "prepare_experiment", "config_text"]
 
 
 def experiments_dir() -> str:
@@ -98,10 +100,15 @@ def parse(files: Sequence[str], bindings: Sequence[str]) -> None:
         gin.add_config_file_search_path(experiments_dir())
     except ValueError:
         pass
+    # gin logs every search-path prefix it tries for an include before the one that
+    # exists; only a real failure (raised below) is worth a line.
+    logging.disable(logging.ERROR)
     try:
         gin.parse_config_files_and_bindings(list(files), list(bindings))
     except (ValueError, NameError, SyntaxError, TypeError, KeyError, IOError) as err:
         raise ValueError(f"bad gin configuration: {err}") from None
+    finally:
+        logging.disable(logging.NOTSET)
     _check_expert_bindings()
 
 
@@ -129,6 +136,23 @@ def _run_moe(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
 EXPERIMENTS = {"moe": _run_moe}
 
 
+def _register_patrol():
+    from ivadjax import pipeline
+
+    return gin.external_configurable(pipeline.run_patrol_study, name="run_patrol_study")
+
+
+run_patrol_study = _register_patrol()
+
+
+def _run_patrol(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
+    # seed 001's hazard study on the patrol task (experiments/patrol/)
+    return run_patrol_study(out_dir, overwrite=overwrite, **overrides)
+
+
+EXPERIMENTS["patrol"] = _run_patrol
+
+
 def _train(experiment: str = "moe") -> str:
     """The experiment kind of the parsed config (bound as ``train.experiment``)."""
     return experiment
@@ -148,3 +172,48 @@ def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
 def operative_config() -> str:
     """The operative gin config of what ran (saved beside every run)."""
     return gin.operative_config_str()
+
+
+# --- sweeps (``ivadjax sweep``, ``ivadjax/_sweep.py``) -----------------------
+
+
+def bound_arguments(name: str) -> dict:
+    """The keyword arguments gin binds for the configurable ``name`` in the parsed
+    config, inside the scope of its task (as the experiment sees them)."""
+    with gin.config_scope(bound_task()):
+        try:
+            return dict(gin.get_bindings(name))
+        except (ValueError, KeyError):
+            return {}
+
+
+def prepare_experiment(*, log=print):
+    """The configured ``'moe'`` experiment up to its gate, and the gate's arguments.
+
+    Runs ``ivadjax.pipeline.prepare_experiment`` with the bound ``run_experiment``
+    arguments and the gin-configured expert fits, inside the task's scope, exactly as
+    ``experiment`` would before training its gate.
+
+    Returns:
+        ``(prepared, gate_params)``: the ``Prepared`` stage and the keyword arguments
+        the experiment would pass to ``train_gate`` (its gin bindings, then
+        ``run_experiment.gate_params`` over them).
+    """
+    from ivadjax import pipeline
+
+    kind = _train_settings()
+    if kind != "moe":
+        raise ValueError(f"a vmapped sweep of the gate needs train.experiment = 'moe', the "
+                         f"config runs {kind!r}")
+    run_kw = bound_arguments("run_experiment")
+    accepted = set(inspect.signature(pipeline.prepare_experiment).parameters) - {"fit_fns", "log"}
+    gate_params = {**bound_arguments("train_gate"), **dict(run_kw.get("gate_params") or {})}
+    with gin.config_scope(bound_task()):
+        prepared = pipeline.prepare_experiment(
+            **{k: v for k, v in run_kw.items() if k in accepted}, fit_fns=expert_fits, log=log)
+    return prepared, gate_params
+
+
+def config_text() -> str:
+    """The parsed config in full (every binding, used or not)."""
+    return gin.config_str()

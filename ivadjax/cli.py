@@ -1,4 +1,5 @@
-"""The ``ivadjax`` command line: ``demo``, ``train``, ``eval``, ``inspect``, ``bench``.
+"""The ``ivadjax`` command line: ``demo``, ``train``, ``eval``, ``sweep``, ``calibrate``,
+``export``, ``inspect``, ``bench``.
 
 Every run reads its parameters from gin (an experiment config from ``experiments/``,
 then the user's ``--gin`` files and ``--gin-param`` bindings) and saves the operative
@@ -138,6 +139,66 @@ def _cmd_eval_folder(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from ivadjax import _sweep
+
+    grid = _sweep.parse_grid(args.grid)
+    out = args.out or os.path.join("runs", "sweep-" + os.path.splitext(
+        os.path.basename(args.config))[0])
+    res = _sweep.run_sweep([args.config, *args.gin], grid, out, bindings=args.gin_param,
+                           random=args.random, seed=args.seed, backend=args.backend,
+                           workers=args.workers, address=args.address,
+                           overwrite=args.overwrite)
+    with open(os.path.join(res.out_dir, "results.md")) as f:
+        print(f.read(), end="")
+    failed = [r["point"] for r in res.rows if r["error"]]
+    print(f"sweep of {len(res.points)} points ({res.path} path) written to {out}/ "
+          "(results.csv, results.md, plots/, point_NNN/)")
+    if failed:
+        raise ValueError(f"{len(failed)} of {len(res.points)} points failed ({', '.join(failed)}); "
+                         f"see {os.path.join(out, 'results.md')}")
+    return 0
+
+
+def _cmd_calibrate(args) -> int:
+    from ivadjax.pipeline import calibrate_run
+
+    try:
+        stats = calibrate_run(args.run, args.false_alarm_rate, per=args.per,
+                              episodes=args.episodes, check_episodes=args.check_episodes,
+                              seed=args.seed, overwrite=args.overwrite)
+    except FileExistsError as err:
+        raise ValueError(str(err)) from None
+    print(f"calibrated detector written to {os.path.join(args.run, 'calibrated')}/ "
+          f"(gmr.npz, calibration.json; target {stats['false_alarm_rate']:g} per {stats['level']})")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from ivadjax import export
+    from ivadjax.pipeline import load_calibrated, load_run
+
+    if args.coreset_ratio is not None and not 0.0 < args.coreset_ratio <= 1.0:
+        raise ValueError(f"--coreset-ratio must be in (0, 1], got {args.coreset_ratio}")
+    if os.path.lexists(args.out) and not args.overwrite:
+        raise ValueError(f"{args.out!r} exists; pass --overwrite to replace it")
+    cal = load_calibrated(args.run)
+    if args.detector == "gmr":
+        run = load_run(args.run, backbone=False)
+        if "gmr" not in run.experts:
+            raise ValueError(f"run {args.run!r} has no gmr expert")
+        model, stats = cal if cal is not None else (run.experts["gmr"], None)
+        export.export_detector(model, args.out, format=args.format, overwrite=args.overwrite,
+                               calibration=stats)
+    else:
+        run = load_run(args.run)
+        export.export_detector(run, args.out, format=args.format, overwrite=args.overwrite,
+                               coreset_ratio=args.coreset_ratio,
+                               calibration=None if cal is None else cal[1])
+    print(f"{args.detector} detector of {args.run} written to {args.out} ({args.format})")
+    return 0
+
+
 def _find_benchmarks() -> str:
     here = os.path.dirname(os.path.abspath(__file__))
     for cand in (os.path.join(os.getcwd(), "benchmarks"),
@@ -207,6 +268,56 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--mode", default="two_stage", choices=["two_stage", "patchcore"])
     e.add_argument("--coreset-ratio", type=float, default=None)
     e.set_defaults(func=_cmd_eval)
+
+    w = sub.add_parser("sweep", help="run a config over a grid of gin bindings: a results "
+                       "table, a plot per parameter, a folder per point (docs/sweeps.md)")
+    w.add_argument("config", help="a .gin file, e.g. experiments/moe/quick.gin")
+    w.add_argument("--grid", action="append", default=[], metavar="PARAM=[V1, V2]",
+                   help="a gin binding and its values, e.g. "
+                   "'train_gate.learning_rate=[0.003, 0.01]' (repeatable)")
+    w.add_argument("--random", type=int, default=None, metavar="N",
+                   help="N distinct points drawn uniformly from the grid (default: all)")
+    w.add_argument("--seed", type=int, default=0, help="seed of the --random draws")
+    w.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="where points that change shapes or data run (default local)")
+    w.add_argument("--workers", type=int, default=None,
+                   help="concurrent points on the process path (default: CPU count)")
+    w.add_argument("--address", default=None,
+                   help="with --backend ray: a running Ray cluster to join")
+    w.add_argument("--out", default=None, help="sweep folder (default runs/sweep-CONFIG_NAME)")
+    w.add_argument("--overwrite", action="store_true", help="replace an existing sweep folder")
+    _add_gin(w)
+    w.set_defaults(func=_cmd_sweep)
+
+    c = sub.add_parser("calibrate", help="conformal thresholds of a run's GMR expert from "
+                       "fresh normal episodes, written to RUN/calibrated/ (docs/deploy.md)")
+    c.add_argument("run", help="a run folder")
+    c.add_argument("--false-alarm-rate", type=float, required=True, metavar="A",
+                   help="target false-alarm rate in (0, 1), e.g. 0.01")
+    c.add_argument("--per", default="episode", choices=["episode", "frame"],
+                   help="the rate per execution (default) or per frame")
+    c.add_argument("--episodes", type=int, default=None,
+                   help="fresh normal calibration episodes (default ceil(1/A) - 1 per episode, "
+                   "20 per frame)")
+    c.add_argument("--check-episodes", type=int, default=None,
+                   help="further fresh normal episodes to measure the achieved rate "
+                   "(default as many; 0 skips)")
+    c.add_argument("--seed", type=int, default=1, help="seed of the fresh episodes (default 1)")
+    c.add_argument("--overwrite", action="store_true", help="replace RUN/calibrated/")
+    c.set_defaults(func=_cmd_calibrate)
+
+    x = sub.add_parser("export", help="a run's fused detector (or its GMR expert) for a robot: "
+                       "ROS 2 YAML, JSON, npz or an ONNX folder (docs/deploy.md)")
+    x.add_argument("run", help="a run folder")
+    x.add_argument("--format", required=True, choices=["ros2", "json", "npz", "onnx"])
+    x.add_argument("--out", required=True, help="the file (ros2, json, npz) or folder (onnx)")
+    x.add_argument("--detector", default="fused", choices=["fused", "gmr"],
+                   help="the whole fused detector (default) or the per-skill GMR expert "
+                   "(calibrated by `ivadjax calibrate` if RUN/calibrated/ exists)")
+    x.add_argument("--coreset-ratio", type=float, default=None, metavar="R",
+                   help="keep this fraction of the visual memory bank's images")
+    x.add_argument("--overwrite", action="store_true", help="replace an existing export")
+    x.set_defaults(func=_cmd_export)
 
     i = sub.add_parser("inspect", help="list the topics of an MCAP file or rosbag2 folder "
                        "(schema, encoding, message count)")

@@ -13,17 +13,24 @@ Each stage is a plain function over typed results, testable on tiny episodes:
 - evaluation (``_evaluate``): ``evaluate`` with the causal filter, per anomaly kind;
   ``tradeoff_curve`` (event delay against false alarms).
 - runs (``_runs``): ``save_run`` / ``load_run`` / ``score_run``; nothing is write-only.
-- the trainer (``_trainer``): ``fit``, ``init_state``, ``TrainConfig``: optax AdamW in one
+- the trainer (``ivadjax/_trainer.py``, re-exported): ``fit``, ``init_state``, ``TrainConfig``: optax AdamW in one
   compiled ``lax.scan`` epoch, early stopping on validation, orbax checkpoints that
   resume an interrupted run, and a vmapped form for sweeps.
-- ``run_experiment`` (``_experiment``): all of it for one task, into a run folder.
+- ``run_experiment`` (``_experiment``): all of it for one task, into a run folder;
+  ``prepare_experiment`` its first stage (splits, expert fits, scores: ``Prepared``).
+
+Sweeps over gin bindings drive these stages from above the config module:
+``ivadjax/_sweep.py`` (``ivadjax sweep``).
 """
 
+from ivadjax.pipeline._calibrate_run import calibrate_run, load_calibrated
 from ivadjax.pipeline._evaluate import METRIC_NAMES, evaluate, tradeoff_curve
-from ivadjax.pipeline._experiment import DEFAULT_SIZES, run_experiment, select_gate
+from ivadjax.pipeline._experiment import (DEFAULT_SIZES, Prepared, prepare_experiment,
+                                         run_experiment, select_gate)
 from ivadjax.pipeline._experts import (DEFAULT_FEATURES, Context, ExpertScores, ExpertSpec,
                                        expert_names, get_expert, register_expert)
 from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
+from ivadjax.pipeline._patrol import run_patrol_study
 from ivadjax.pipeline._report import table_markdown
 from ivadjax.pipeline._runs import Run, load_expert_outputs, load_run, save_run, score_run
 from ivadjax.pipeline._splits import (SPLITS, simulate_splits, split_key, take_episodes,
@@ -38,5 +45,6 @@ __all__ = [
     "METRIC_NAMES", "evaluate", "tradeoff_curve", "table_markdown",
     "Run", "save_run", "load_run", "score_run", "load_expert_outputs",
     "TrainConfig", "TrainState", "fit", "init_state", "make_optimizer",
-    "DEFAULT_SIZES", "run_experiment", "select_gate",
+    "DEFAULT_SIZES", "run_experiment", "select_gate", "prepare_experiment", "Prepared",
+    "calibrate_run", "load_calibrated", "run_patrol_study",
 ]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import itertools
 import os
 import time
-from typing import Callable, Mapping, Optional, Sequence
+from typing import Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax
 import numpy as np
@@ -26,7 +26,8 @@ from ivadjax.pipeline._fuse import (fit_experts, fit_fusion, fuse, gate_inputs, 
                                     rescore_experts, scaled_models, score_experts, write_back)
 from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes, without_kind
 
-__all__ = ["run_experiment", "DEFAULT_SIZES", "select_gate"]
+__all__ = ["run_experiment", "prepare_experiment", "Prepared", "DEFAULT_SIZES",
+           "select_gate"]
 
 DEFAULT_SIZES = {"demos": 24, "calibration": 12, "stage_train": 1000, "gate_train": 2000,
                  "validation": 200, "test": 400}
@@ -115,6 +116,130 @@ def _tradeoffs(scores, models, episodes, gate, window, scales):
     return curves
 
 
+class Prepared(NamedTuple):
+    """An experiment up to the gate: splits simulated, experts fitted and scored.
+
+    Attributes:
+        task: the task's name.
+        seed: the experiment's seed; key: ``jax.random.key(seed)``.
+        sizes: episodes per split (defaults filled in).
+        experts: the experts used, in registry order.
+        window: majority-filter window in frames.
+        held: the anomaly kind held out for the generalisation result (or ``None``).
+        splits: ``{split: Episodes}``.
+        context: the experts' ``Context``.
+        fitted: ``{expert: fitted model}`` (hand-set thresholds).
+        scores: ``{split: {expert: ExpertScores}}`` for ``gate_train``, ``validation``
+            and ``test``.
+        backbone: ``{"name", "weights", "input_size"}`` of the visual features, or
+            ``None`` when no expert reads frames through a backbone.
+    """
+
+    task: str
+    seed: int
+    key: jax.Array
+    sizes: dict
+    experts: tuple
+    window: int
+    held: Optional[str]
+    splits: dict
+    context: Context
+    fitted: dict
+    scores: dict
+    backbone: Optional[dict]
+
+
+class _Plan(NamedTuple):
+    """Checked arguments of an experiment (before any work)."""
+
+    task: str
+    seed: int
+    sizes: dict
+    experts: tuple
+    window: int
+    held: Optional[str]
+    sim_task: object
+    needs_frames: bool
+
+
+def _plan(task, seed, sizes, experts, window, holdout, task_overrides) -> _Plan:
+    from ivadjax import sim
+
+    experts = check_experts(experts)
+    if task not in sim.task_names():
+        raise ValueError(f"task must be one of {list(sim.task_names())}, got {task!r}")
+    seed = check_int("seed", seed)
+    window = check_int("window", window, minimum=1)
+    sizes = {**DEFAULT_SIZES, **dict(sizes or {})}
+    unknown = sorted(set(sizes) - set(SPLITS))
+    if unknown:
+        raise ValueError(f"sizes names unknown split(s) {unknown}; splits are {list(SPLITS)}")
+    t = sim.make_task(task, **dict(task_overrides or {}))
+    kinds = t.anomaly_names[1:]
+    held = kinds[0] if holdout == "first" else holdout
+    if held is not None and held not in kinds:
+        raise ValueError(f"holdout must be one of {list(kinds)}, 'first' or None, got {holdout!r}")
+    needs_frames = any(get_expert(n).needs_frames for n in experts)
+    return _Plan(task, seed, sizes, experts, window, held, t, needs_frames)
+
+
+def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights,
+             backbone_input_size, backend, fit_fns, clock, log) -> Prepared:
+    from ivadjax import models
+
+    key = jax.random.key(plan.seed)
+    tag = lambda msg: log(f"[{plan.task}] {msg}")  # noqa: E731
+    splits = simulate_splits(plan.sim_task, key, plan.sizes, backend=backend,
+                             render=plan.needs_frames)
+    clock.lap("simulation", tag)
+    bb = None
+    if any(n == "visual_knn" for n in plan.experts):
+        bb = models.get_backbone(backbone, weights=backbone_weights,
+                                 input_size=backbone_input_size)
+    ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb)
+    fitted = fit_experts(splits, plan.experts, key=split_key(key, "experts"), context=ctx,
+                         params=expert_params, fit_fns=fit_fns)
+    clock.lap("expert fits", tag)
+    scores = {s: score_experts(fitted, splits[s], ctx) for s in ("gate_train", "validation", "test")}
+    clock.lap("expert scoring", tag)
+    described = None if bb is None else {"name": backbone, "weights": backbone_weights,
+                                         "input_size": backbone_input_size}
+    return Prepared(task=plan.task, seed=plan.seed, key=key, sizes=plan.sizes,
+                    experts=plan.experts, window=plan.window, held=plan.held, splits=splits,
+                    context=ctx, fitted=fitted, scores=scores, backbone=described)
+
+
+def prepare_experiment(*, task: str = "box_grasp", seed: int = 0,
+                       sizes: Optional[Mapping[str, int]] = None,
+                       experts: Sequence[str] = ("gmr", "visual_knn", "stage_classifier"),
+                       features: Optional[Mapping] = None,
+                       expert_params: Optional[Mapping[str, Mapping]] = None,
+                       window: int = 8, holdout: Optional[str] = "first",
+                       backbone: str = "mobilenet_v2", backbone_weights: str = "imagenet",
+                       backbone_input_size: int = 224, backend: str = "auto",
+                       task_overrides: Optional[Mapping] = None,
+                       fit_fns: Optional[Mapping[str, Callable]] = None,
+                       log: Callable = print) -> Prepared:
+    """The first stage of :func:`run_experiment`: everything before the gate.
+
+    Simulates the splits, fits the experts and scores ``gate_train``, ``validation``
+    and ``test``, exactly as :func:`run_experiment` does with the same arguments (a
+    sweep of the gate's parameters trains every gate on one preparation).
+
+    Args:
+        task, seed, sizes, experts, features, expert_params, window, holdout,
+        backbone, backbone_weights, backbone_input_size, backend, task_overrides,
+        fit_fns, log: as :func:`run_experiment`.
+
+    Returns:
+        A :class:`Prepared`.
+    """
+    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
+    return _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
+                    backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
+                    backend=backend, fit_fns=fit_fns, clock=_Clock(), log=log)
+
+
 def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    sizes: Optional[Mapping[str, int]] = None,
                    experts: Sequence[str] = ("gmr", "visual_knn", "stage_classifier"),
@@ -158,40 +283,27 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     Returns:
         The metrics written to ``metrics.json``.
     """
-    from ivadjax import models, sim
-
-    experts = check_experts(experts)
-    if task not in sim.task_names():
-        raise ValueError(f"task must be one of {list(sim.task_names())}, got {task!r}")
-    seed = check_int("seed", seed)
-    window = check_int("window", window, minimum=1)
-    sizes = {**DEFAULT_SIZES, **dict(sizes or {})}
-    unknown = sorted(set(sizes) - set(SPLITS))
-    if unknown:
-        raise ValueError(f"sizes names unknown split(s) {unknown}; splits are {list(SPLITS)}")
-    t = sim.make_task(task, **dict(task_overrides or {}))
-    kinds = t.anomaly_names[1:]
-    held = kinds[0] if holdout == "first" else holdout
-    if held is not None and held not in kinds:
-        raise ValueError(f"holdout must be one of {list(kinds)}, 'first' or None, got {holdout!r}")
-    needs_frames = any(get_expert(n).needs_frames for n in experts)
+    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     clock = _Clock()
-    key = jax.random.key(seed)
-    tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
+    prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
+                    backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
+                    backend=backend, fit_fns=fit_fns, clock=clock, log=log)
+    return _finish(prep, tmp, out_dir, gate_params=gate_params,
+                   gate_candidates=gate_candidates, tradeoff_scales=tradeoff_scales,
+                   expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
+                   clock=clock, log=log)
 
-    splits = simulate_splits(t, key, sizes, backend=backend, render=needs_frames)
-    clock.lap("simulation", tag)
-    bb = None
-    if any(n == "visual_knn" for n in experts):
-        bb = models.get_backbone(backbone, weights=backbone_weights,
-                                 input_size=backbone_input_size)
-    ctx = Context(task=task, features=task_features(task, features), backbone=bb)
-    fitted = fit_experts(splits, experts, key=split_key(key, "experts"), context=ctx,
-                         params=expert_params, fit_fns=fit_fns)
-    clock.lap("expert fits", tag)
-    scores = {s: score_experts(fitted, splits[s], ctx) for s in ("gate_train", "validation", "test")}
-    clock.lap("expert scoring", tag)
+
+def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
+            tradeoff_scales, expert_params, fit_fns, train_gate, clock, log) -> dict:
+    """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
+    evaluation, generalisation, and the run folder."""
+    task, seed, sizes, experts, window, held = (prep.task, prep.seed, prep.sizes, prep.experts,
+                                                prep.window, prep.held)
+    key, splits, ctx, fitted, scores = (prep.key, prep.splits, prep.context, prep.fitted,
+                                        prep.scores)
+    tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
     gate, hist, selection = select_gate(
         scores["gate_train"], splits["gate_train"], scores["validation"], splits["validation"],
         key=split_key(key, "gate"), window=window, gate_params=dict(gate_params or {}),
@@ -233,8 +345,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     R.plot_tradeoff(os.path.join(tmp, "plots", "tradeoff.png"), curves, title=task)
     names = gate_inputs(scores["test"])
     _runs.save_run(tmp, task=task, experts=calibrated, handset=fitted, gate=gate_wb, context=ctx,
-                   backbone=None if bb is None else {"name": backbone, "weights": backbone_weights,
-                                                      "input_size": backbone_input_size},
+                   backbone=prep.backbone,
                    window=window, gate_inputs=names,
                    extra={"seed": seed, "sizes": sizes, "holdout": held,
                           "gate_selection": selection["chosen"]})

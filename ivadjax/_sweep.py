@@ -1,0 +1,582 @@
+"""Sweeps: one experiment config over a grid of gin bindings.
+
+A grid maps gin binding names to lists of values (``parse_grid``); its points are
+every combination, or ``random`` of them drawn uniformly (``sweep_points``). Two
+paths run the points:
+
+- **vmapped**: when every grid parameter is a number the gate's compiled training
+  reads (``VMAPPED``: ``train_gate.<name>`` for the names in
+  ``ivadjax.moe.SWEEPABLE``, and ``train_gate.seed``, which picks the gate's key),
+  the experiment is prepared once (splits, expert fits, scores;
+  ``prepare_experiment``), every gate trains in one vmapped program
+  (``ivadjax.moe.train_gate_sweep``, with the inputs ``fit_fusion`` gives), and
+  each point is evaluated on validation and test with the causal filter.
+- **process**: any other parameter changes shapes or data (split sizes, expert
+  fits, the task, the experiment's seed); each point then runs what
+  ``ivadjax train CONFIG --gin-param ... --out DIR/point_NNN`` runs, in a worker
+  process (``concurrent.futures`` with the spawn context) or a Ray task.
+
+Outputs (``write_results``): ``results.csv``, ``results.md``, ``plots/<param>.png``,
+``sweep.json`` and one folder per point, ``point_NNN/``.
+"""
+
+from __future__ import annotations
+
+import ast
+import csv
+import itertools
+import math
+import os
+import re
+import shutil
+from typing import Callable, Mapping, NamedTuple, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["VMAPPED", "GATE_SEED", "RESULT_COLUMNS", "SweepResult", "parse_grid",
+           "sweep_points", "binding", "is_vmapped", "sweep_gates", "evaluate_gate",
+           "run_sweep", "write_results"]
+
+#: The sweep parameter that seeds the gate alone: point key
+#: ``fold_in(split_key(key, "gate"), seed)`` (vmapped path only; ``train_gate`` has no
+#: such argument, so ``ivadjax train`` cannot bind it).
+GATE_SEED = "train_gate.seed"
+
+
+def _vmapped_names() -> tuple:
+    from ivadjax import moe
+
+    return tuple(f"train_gate.{n}" for n in moe.SWEEPABLE if n != "key") + (GATE_SEED,)
+
+
+#: Grid parameters that train in one vmapped program.
+VMAPPED = _vmapped_names()
+
+#: Columns of the results table after the point's parameters (test split, causal filter).
+RESULT_COLUMNS = ("gate_f1", "gate_f1_at_50", "gate_event_delay", "gate_early_false_alarms",
+                  "wta_f1", "wta_f1_at_50", "wta_event_delay", "wta_early_false_alarms",
+                  "validation_criterion")
+
+_NAME = re.compile(r"^([A-Za-z_][\w.]*/)*[A-Za-z_]\w*(\.[A-Za-z_]\w*)+$")
+
+
+class SweepResult(NamedTuple):
+    """What a sweep did.
+
+    Attributes:
+        out_dir: the sweep folder.
+        path: ``"vmapped"`` or ``"process"``.
+        points: the points, ``{param: value}`` each, in ``point_NNN`` order.
+        rows: per point, its parameters, ``point`` and the ``RESULT_COLUMNS``
+            (``error`` set where a point failed).
+    """
+
+    out_dir: str
+    path: str
+    points: list
+    rows: list
+
+
+def parse_grid(specs: Sequence[str]) -> dict:
+    """``{param: [values]}`` from ``'param=[v1, v2, ...]'`` strings.
+
+    Values are Python literals (``ast.literal_eval`` of the bracketed list).
+
+    Raises:
+        ValueError: naming the parameter (or the spec) of a malformed entry.
+    """
+    grid: dict = {}
+    for spec in specs:
+        name, eq, text = str(spec).partition("=")
+        name = name.strip()
+        if not eq or not name:
+            raise ValueError(f"--grid {spec!r} must read PARAM=[v1, v2, ...], e.g. "
+                             "'train_gate.learning_rate=[0.01, 0.03]'")
+        if not _NAME.match(name):
+            raise ValueError(f"--grid parameter {name!r} is not a gin binding name "
+                             "(configurable.parameter, e.g. train_gate.learning_rate)")
+        if name in grid:
+            raise ValueError(f"--grid parameter {name!r} is given twice")
+        text = text.strip()
+        if not (text.startswith("[") and text.endswith("]")):
+            raise ValueError(f"--grid {name}: values must be a bracketed list such as "
+                             f"[0.01, 0.03], got {text!r}")
+        try:
+            values = ast.literal_eval(text)
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            raise ValueError(f"--grid {name}: {text!r} is not a list of Python literals") \
+                from None
+        if not values:
+            raise ValueError(f"--grid {name}: the list of values is empty")
+        seen = [repr(v) for v in values]
+        dup = sorted({s for s in seen if seen.count(s) > 1})
+        if dup:
+            raise ValueError(f"--grid {name}: lists the value(s) {', '.join(dup)} twice")
+        grid[name] = list(values)
+    if not grid:
+        raise ValueError("a sweep needs at least one --grid PARAM=[v1, v2, ...]")
+    return grid
+
+
+def sweep_points(grid: Mapping[str, Sequence], *, random: Optional[int] = None,
+                 seed: int = 0) -> list:
+    """The points of ``grid``: every combination, or ``random`` distinct ones.
+
+    Args:
+        grid: ``{param: [values]}``.
+        random: draw this many distinct points, each parameter's value uniformly from
+            its list (``None``: the full grid, in ``itertools.product`` order).
+        seed: seed of the draws.
+
+    Returns:
+        A list of ``{param: value}``.
+    """
+    names = list(grid)
+    if random is None:
+        return [dict(zip(names, vals)) for vals in itertools.product(*grid.values())]
+    if isinstance(random, bool) or not isinstance(random, int) or random < 1:
+        raise ValueError(f"--random must be a positive integer, got {random!r}")
+    size = math.prod(len(v) for v in grid.values())
+    if random > size:
+        raise ValueError(f"--random {random} asks for more points than the grid has ({size})")
+    rng = np.random.default_rng(seed)
+    picked, out = set(), []
+    while len(out) < random:
+        idx = tuple(int(rng.integers(len(grid[n]))) for n in names)
+        if idx not in picked:
+            picked.add(idx)
+            out.append({n: grid[n][i] for n, i in zip(names, idx)})
+    return out
+
+
+def binding(param: str, value) -> str:
+    """The gin binding line ``param = value``."""
+    return f"{param} = {value!r}"
+
+
+def is_vmapped(grid: Mapping) -> bool:
+    """Whether every grid parameter trains in the gate's vmapped program."""
+    return all(p in VMAPPED for p in grid)
+
+
+def _check_vmapped_values(grid: Mapping) -> None:
+    from ivadjax.moe._gate import _point_values
+
+    for param, values in grid.items():
+        name = param.split(".", 1)[1]
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"--grid {param}: values must be numbers, got {v!r}")
+            if param == GATE_SEED:
+                if not isinstance(v, int) or v < 0:
+                    raise ValueError(f"--grid {param}: seeds must be integers >= 0, got {v!r}")
+                continue
+            kw = dict(learning_rate=1e-2, weight_decay=0.0, init_alpha=1.0, early_weight=1.0,
+                      pos_weight=1.0)
+            kw[name] = v
+            try:
+                _point_values(**kw)
+            except ValueError as err:
+                raise ValueError(f"--grid {param}: {err}") from None
+
+
+def _parse(files, bindings) -> None:
+    """``_config.parse``, quiet (gin logs every include search path it tries), with
+    its error in one line."""
+    import logging
+
+    from ivadjax import _config
+
+    logging.disable(logging.ERROR)
+    try:
+        _config.parse(list(files), list(bindings))
+    except ValueError as err:
+        raise ValueError(str(err).splitlines()[0].strip()) from None
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def _check_bindings(files, bindings, grid, points) -> None:
+    """Parses the config alone, with each grid value alone (an error names its
+    parameter), then with each point's bindings: unknown names fail before any work."""
+    _parse(files, bindings)
+    for param, values in grid.items():
+        if param == GATE_SEED:
+            continue
+        for v in values:
+            try:
+                _parse(files, [*bindings, binding(param, v)])
+            except ValueError as err:
+                raise ValueError(f"--grid {param}: {err}") from None
+            _check_not_shadowed(param, v)
+    if len(grid) > 1:
+        for pt in points:
+            _parse(files, [*bindings, *(binding(p, v) for p, v in pt.items()
+                                        if p != GATE_SEED)])
+
+
+def _check_not_shadowed(param: str, value) -> None:
+    """An unscoped binding that a binding in the task's scope overrides (the
+    experiment runs inside that scope) would sweep nothing: refuse it."""
+    from ivadjax import _config
+
+    if "/" in param:
+        return
+    configurable, name = param.rsplit(".", 1)
+    bound = _config.bound_arguments(configurable)
+    if name in bound and repr(bound[name]) != repr(value):
+        task = _config.bound_task()
+        raise ValueError(f"--grid {param}: the config binds {task}/{param} = {bound[name]!r}, "
+                         f"which wins inside the task's scope; sweep '{task}/{param}' instead")
+
+
+def _gate_point(pt: Mapping, gate_key) -> dict:
+    import jax
+
+    out = {p.split(".", 1)[1]: float(v) for p, v in pt.items() if p != GATE_SEED}
+    if GATE_SEED in pt:
+        out["key"] = jax.random.fold_in(gate_key, int(pt[GATE_SEED]))
+    return out
+
+
+def sweep_gates(prepared, points: Sequence[Mapping], *, gate_params: Mapping,
+                progress: Optional[str] = None) -> list:
+    """Trains the gate of every point in one vmapped program.
+
+    Args:
+        prepared: ``prepare_experiment``'s result.
+        points: ``{param: value}`` over :data:`VMAPPED` parameters.
+        gate_params: the other ``train_gate`` arguments (a point's value wins).
+        progress: label of a progress bar over epochs.
+
+    Returns:
+        ``[(gate, history)]`` per point; point ``i`` equals ``fit_fusion`` with the
+        experiment's gate key (``fold_in`` of it by the point's ``train_gate.seed``)
+        and ``{**gate_params, **point}``.
+    """
+    import functools
+
+    from ivadjax import moe
+    from ivadjax.pipeline._fuse import fit_fusion
+    from ivadjax.pipeline._splits import split_key
+
+    bad = sorted({p for pt in points for p in pt} - set(VMAPPED))
+    if bad:
+        raise ValueError(f"points set {bad}, which do not sweep in one vmapped program; "
+                         f"those that do: {list(VMAPPED)}")
+    gate_key = split_key(prepared.key, "gate")
+    pts = [_gate_point(pt, gate_key) for pt in points]
+    shared = {k: v for k, v in dict(gate_params).items() if k not in ("key", "progress")}
+    train = functools.partial(moe.train_gate_sweep, points=pts, progress=progress)
+    return fit_fusion(prepared.scores["gate_train"], prepared.splits["gate_train"],
+                      key=gate_key, train_gate=train, **shared)
+
+
+def _summary(res: Mapping) -> dict:
+    keys = ("f1", "f1_at_50", "event_delay", "early_false_alarms", "precision", "recall")
+    return {k: res.get(k) for k in keys}
+
+
+def evaluate_gate(prepared, gate) -> dict:
+    """One gate on the validation and test splits (causal filter), with
+    winner-takes-all beside it on test.
+
+    Returns:
+        ``{"validation": {...}, "validation_criterion": mean of F1 and F1@50,
+        "test": {"gate": {...}, "wta": {...}}}``.
+    """
+    from ivadjax.pipeline import _evaluate as E
+    from ivadjax.pipeline._experiment import _criterion
+    from ivadjax.pipeline._fuse import fuse
+
+    w = prepared.window
+    val_ep, test_ep = prepared.splits["validation"], prepared.splits["test"]
+    val = E.evaluate({"gate": fuse(prepared.scores["validation"], val_ep, gate)["preds"]["gate"]},
+                     val_ep, window=w, offline_column=False)["gate"]
+    preds = fuse(prepared.scores["test"], test_ep, gate)["preds"]
+    test = E.evaluate({"gate": preds["gate"], "wta": preds["wta"]}, test_ep, window=w,
+                      offline_column=False)
+    return {"validation": _summary(val), "validation_criterion": _criterion(val),
+            "test": {m: _summary(test[m]) for m in ("gate", "wta")}}
+
+
+def _row(i: int, pt: Mapping, res: Optional[Mapping], error: Optional[str] = None) -> dict:
+    row = {"point": f"point_{i:03d}", **pt}
+    for col in RESULT_COLUMNS:
+        row[col] = None
+    if res is not None:
+        for m in ("gate", "wta"):
+            for k in ("f1", "f1_at_50", "event_delay", "early_false_alarms"):
+                row[f"{m}_{k}"] = res["test"][m][k]
+        row["validation_criterion"] = res["validation_criterion"]
+    row["error"] = error
+    return row
+
+
+def _run_vmapped(files, bindings, points, out_dir, log) -> list:
+    from tqdm.auto import tqdm
+
+    from ivadjax import _config
+    from ivadjax.pipeline._runs import write_json
+    from ivadjax.pipeline._serialize import save_tree
+
+    _parse(files, bindings)
+    with open(os.path.join(out_dir, "config.gin"), "w") as f:
+        f.write(_config.config_text())
+    prepared, gate_params = _config.prepare_experiment(log=log)
+    log(f"training {len(points)} gates in one vmapped program")
+    trained = sweep_gates(prepared, points, gate_params=gate_params, progress="gates")
+    rows = []
+    for i, (pt, (gate, hist)) in enumerate(tqdm(list(zip(points, trained)), desc="points",
+                                                 unit="point")):
+        res = evaluate_gate(prepared, gate)
+        folder = os.path.join(out_dir, f"point_{i:03d}")
+        os.makedirs(folder, exist_ok=True)
+        save_tree(os.path.join(folder, "gate.npz"), gate)
+        write_json(os.path.join(folder, "metrics.json"),
+                   {"params": pt, **res, "train_history": {
+                       "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}})
+        rows.append(_row(i, pt, res))
+    return rows
+
+
+def _train_point(files: Sequence[str], bindings: Sequence[str], out_dir: str) -> dict:
+    """One process-path point: ``ivadjax train`` semantics into ``out_dir``.
+
+    Returns ``{"result": {...}}`` or ``{"error": "one line"}`` (never raises, so that a
+    failing point does not stop the others).
+    """
+    try:
+        from ivadjax import _config
+
+        _parse(files, bindings)
+        lines: list = []
+        metrics = _config.experiment(out_dir, log=lines.append)
+        with open(os.path.join(out_dir, "operative_config.gin"), "w") as f:
+            f.write(_config.operative_config())
+        with open(os.path.join(out_dir, "log.txt"), "w") as f:
+            f.write("\n".join(str(x) for x in lines) + "\n")
+        sel = metrics.get("gate", {}).get("selection", {})
+        crit = [c["criterion"] for c in sel.get("candidates", [])
+                if c.get("params") == sel.get("chosen")]
+        return {"result": {"test": {m: _summary(metrics[m]) for m in ("gate", "wta")},
+                           "validation_criterion": crit[0] if crit else None}}
+    except Exception as err:  # noqa: BLE001 - reported per point, in one line
+        return {"error": f"{type(err).__name__}: {err}".splitlines()[0]}
+
+
+def _local_pool(tasks, workers):
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    with cf.ProcessPoolExecutor(max_workers=workers,
+                                mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_point, *t): i for i, t in enumerate(tasks)}
+        for fut in cf.as_completed(futures):
+            try:
+                yield futures[fut], fut.result()
+            except Exception as err:  # noqa: BLE001 - a worker that died
+                yield futures[fut], {"error": f"worker failed: {type(err).__name__}: {err}"}
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--backend ray needs Ray: pip install 'ivadjax[ray]'") from None
+    return ray
+
+
+def _ray_pool(tasks, workers, address):
+    ray = _import_ray()
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:  # a local cluster of ``workers`` CPUs
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(_train_point)
+        refs = {remote.remote(*t): i for i, t in enumerate(tasks)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                try:
+                    yield refs[ref], ray.get(ref)
+                except Exception as err:  # noqa: BLE001 - a task that died
+                    yield refs[ref], {"error": f"ray task failed: {type(err).__name__}"}
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_processes(files, bindings, points, out_dir, backend, workers, address, log) -> list:
+    from tqdm.auto import tqdm
+
+    tasks = [(list(files), [*bindings, *(binding(p, v) for p, v in pt.items())],
+              os.path.join(out_dir, f"point_{i:03d}")) for i, pt in enumerate(points)]
+    log(f"running {len(points)} points as separate processes ({backend}, {workers} workers)")
+    pool = (_local_pool(tasks, workers) if backend == "local"
+            else _ray_pool(tasks, workers, address))
+    rows = [None] * len(points)
+    with tqdm(total=len(points), desc="points", unit="point") as bar:
+        for i, out in pool:
+            rows[i] = _row(i, points[i], out.get("result"), out.get("error"))
+            if out.get("error"):
+                log(f"point_{i:03d} failed: {out['error']}")
+            bar.update(1)
+    return rows
+
+
+def _prepare_out(out_dir: str, overwrite: bool) -> str:
+    out_dir = os.path.abspath(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"--out {out_dir!r} is a file, not a folder")
+    if os.path.isdir(out_dir) and os.listdir(out_dir):
+        if not overwrite:
+            raise ValueError(f"--out {out_dir!r} exists and is not empty; choose another "
+                             "folder or pass --overwrite to replace it")
+        shutil.rmtree(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    return out_dir
+
+
+def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, *,
+              bindings: Sequence[str] = (), random: Optional[int] = None, seed: int = 0,
+              backend: str = "local", workers: Optional[int] = None,
+              address: Optional[str] = None, overwrite: bool = False,
+              log: Callable = print) -> SweepResult:
+    """Runs the config ``files`` (then ``bindings``) at every point of ``grid``.
+
+    Every point's bindings are parsed before anything runs, so an unknown binding
+    fails at once. Grids of :data:`VMAPPED` parameters only take the vmapped path
+    (``backend`` and ``workers`` unused); any other grid runs one process per point.
+
+    Args:
+        files: gin files (the experiment config first).
+        grid: ``{gin binding name: [values]}`` (``parse_grid``).
+        out_dir: the sweep folder (must not exist or be empty unless ``overwrite``).
+        bindings: further gin bindings, the same for every point.
+        random, seed: draw ``random`` points of the grid (``sweep_points``).
+        backend: ``"local"`` (worker processes) or ``"ray"``.
+        workers: concurrent points on the process path (default: the CPU count).
+        address: with ``backend="ray"``, a running cluster to join (default: start
+            a local one).
+        overwrite: replace an existing sweep folder.
+        log: where progress lines go.
+
+    Returns:
+        A :class:`SweepResult`; the table and plots are in ``out_dir``.
+    """
+    for f in files:
+        if not os.path.isfile(f):
+            raise ValueError(f"gin config file {f!r} does not exist")
+    files = [os.path.abspath(f) for f in files]
+    if backend not in ("local", "ray"):
+        raise ValueError(f"--backend must be 'local' or 'ray', got {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address needs --backend ray")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 1):
+        raise ValueError(f"--workers must be a positive integer, got {workers!r}")
+    points = sweep_points(grid, random=random, seed=seed)
+    vmapped = is_vmapped(grid)
+    _check_vmapped_values({p: v for p, v in grid.items() if p in VMAPPED})
+    if not vmapped and GATE_SEED in grid:
+        raise ValueError(f"--grid {GATE_SEED} sweeps on the vmapped path only (with other "
+                         f"gate parameters: {', '.join(VMAPPED[:-1])}); "
+                         "use run_experiment.seed beside parameters that change the data")
+    _check_bindings(files, bindings, grid, points)
+    if backend == "ray" and not vmapped:
+        _import_ray()
+    out_dir = _prepare_out(out_dir, overwrite)
+    workers = min(len(points), workers or os.cpu_count() or 1)
+    if vmapped:
+        rows = _run_vmapped(files, bindings, points, out_dir, log)
+    else:
+        rows = _run_processes(files, bindings, points, out_dir, backend, workers, address, log)
+    result = SweepResult(out_dir=out_dir, path="vmapped" if vmapped else "process",
+                         points=points, rows=rows)
+    write_results(out_dir, grid, result, files=files, bindings=bindings)
+    return result
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return "n/a" if not math.isfinite(v) else f"{v:.4g}"
+    return str(v)
+
+
+def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
+                  files: Sequence[str] = (), bindings: Sequence[str] = ()) -> None:
+    """``results.csv``, ``results.md``, ``plots/<param>.png`` and ``sweep.json``."""
+    from ivadjax.pipeline._runs import write_json
+
+    params = list(grid)
+    cols = ["point", *params, *RESULT_COLUMNS, "error"]
+    with open(os.path.join(out_dir, "results.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for r in result.rows:
+            w.writerow(["" if r[c] is None else r[c] for c in cols])
+    md = ["| " + " | ".join(cols[:-1]) + " |", "|" + "---|" * (len(cols) - 1)]
+    for r in result.rows:
+        md.append("| " + " | ".join(_fmt(r[c]) for c in cols[:-1]) + " |")
+    failed = [r for r in result.rows if r["error"]]
+    text = "\n".join(md) + "\n"
+    if failed:
+        text += "\nFailed points:\n\n" + "".join(f"- {r['point']}: {r['error']}\n"
+                                                  for r in failed)
+    with open(os.path.join(out_dir, "results.md"), "w") as f:
+        f.write(text)
+    os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
+    for p in params:
+        _plot_param(os.path.join(out_dir, "plots", f"{p.replace('/', '_')}.png"), p,
+                    result.rows)
+    write_json(os.path.join(out_dir, "sweep.json"),
+               {"path": result.path, "grid": {k: list(v) for k, v in grid.items()},
+                "points": result.points, "files": [os.path.basename(f) for f in files],
+                "bindings": list(bindings)})
+
+
+def _plot_param(path: str, param: str, rows: Sequence[Mapping]) -> None:
+    """Test F1 and F1@50 of the gate (and winner-takes-all's F1) against ``param``;
+    a marker per point, a line through the mean per value."""
+    from ivadjax.pipeline._report import _figure
+
+    values = list(dict.fromkeys(repr(r[param]) for r in rows))
+    numeric = all(isinstance(r[param], (int, float)) and not isinstance(r[param], bool)
+                  for r in rows)
+    if numeric:
+        xs = sorted({float(r[param]) for r in rows})
+        pos = {x: x for x in xs}
+        key = lambda r: float(r[param])  # noqa: E731
+    else:
+        xs = values
+        pos = {v: i for i, v in enumerate(values)}
+        key = lambda r: repr(r[param])  # noqa: E731
+    fig = _figure((5.5, 4.0))
+    ax = fig.subplots()
+    for col, label, style in (("gate_f1", "gate F1", "-o"), ("gate_f1_at_50", "gate F1@50", "-s"),
+                              ("wta_f1", "wta F1", "--^")):
+        pts = [(pos[key(r)], r[col]) for r in rows if r[col] is not None]
+        if not pts:
+            continue
+        px, py = zip(*pts)
+        ax.scatter(px, py, s=12, alpha=0.5)
+        means = [(pos[x], np.mean([y for a, y in pts if a == pos[x]]))
+                 for x in xs if any(a == pos[x] for a, _ in pts)]
+        ax.plot(*zip(*means), style, ms=4, label=label)
+    if numeric and xs[0] > 0 and xs[-1] / xs[0] >= 20:
+        ax.set_xscale("log")
+    if not numeric:
+        ax.set_xticks(range(len(values)), values, rotation=20, fontsize=8)
+    ax.set_xlabel(param)
+    ax.set_ylabel("test metric (causal filter)")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    fig.savefig(path, dpi=100)
