@@ -7,6 +7,16 @@ the jax figure includes `block_until_ready` and host transfer of the results.
 
     python benchmarks/deploy.py
     python benchmarks/deploy.py --repeats 500
+
+With ``--fused RUN`` (a run folder), the run's fused detector instead: per-frame latency of
+``ivadjax.deploy.FusedRuntime.step`` (numpy; the backbone in ONNX Runtime) at a frame
+without a camera image (GMR + held visual results + gate + filter) and at a camera frame
+(also the backbone, the k-NN search and the stage CNN), against the jax path: the jitted
+pieces one frame at a time (``gmm.skill_gmr_detect_all`` on one frame,
+``backbone.extract``, ``knn.make_stream_scorer``, ``moe.gate_stream_step``) and
+``pipeline.score_run`` on a whole episode, divided by its frames.
+
+    python benchmarks/deploy.py --fused runs/box_grasp
 """
 
 from __future__ import annotations
@@ -42,10 +52,78 @@ def median_time(fn, repeats):
     return statistics.median(ts)
 
 
+def fused(run_dir, repeats):
+    """Per-frame latency of a run's fused detector: runtime against the jax path."""
+    import jax.numpy as jnp
+
+    from ivadjax import knn, moe, pipeline, sim
+    from ivadjax.pipeline._experts import get_expert
+
+    run = pipeline.load_run(run_dir)
+    visual = "visual_knn" in run.experts
+    frames = any(get_expert(n).needs_frames for n in run.experts)
+    ep = pipeline.simulate_splits(sim.make_task(run.manifest["task"]), jax.random.key(3),
+                                  {"bench": 1}, render=frames, progress=False)["bench"]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        rt = deploy.load(export.export_detector(run, os.path.join(tmp, "f"),
+                                                format="onnx" if visual else "npz"))
+        f0, s0, p0 = np.asarray(ep.features[0, 10]), int(ep.skill[0, 10]), float(ep.phase[0, 10])
+        img = np.asarray(ep.frames[0, 2]) if frames else None
+        rt.reset()
+        rows.append(("runtime step, no image", median_time(lambda: rt.step(f0, None, s0, p0),
+                                                         repeats)))
+        if frames:
+            rows.append(("runtime step, camera frame",
+                         median_time(lambda: rt.step(f0, img, s0, p0), repeats)))
+        if visual:
+            rows.append(("  of which backbone (ONNX Runtime)",
+                         median_time(lambda: rt.backbone_features(img), repeats)))
+        one = pipeline.take_episodes(ep, [0]).replace(
+            features=np.asarray(ep.features)[:, 10:11], phase=np.asarray(ep.phase)[:, 10:11],
+            skill=np.asarray(ep.skill)[:, 10:11], label=np.asarray(ep.label)[:, 10:11])
+        from ivadjax import gmm
+
+        def jax_gmr():
+            out = gmm.skill_gmr_detect_all(run.experts["gmr"], one)
+            return jax.block_until_ready(out[0].pred)
+
+        rows.append(("jax: GMR on one frame", median_time(jax_gmr, repeats)))
+        gate = run.gate
+        state = moe.gate_stream_init(gate)
+        e = len(gate.expert_names)
+        eps_t = jnp.ones((e,), jnp.float32)
+        rows.append(("jax: gate_stream_step", median_time(
+            lambda: jax.block_until_ready(moe.gate_stream_step(
+                gate, state, eps_t, jnp.float32(p0), jnp.int32(s0))[1]), repeats)))
+        if visual:
+            bb = run.context.backbone
+            rows.append(("jax: backbone.extract, one frame", median_time(
+                lambda: jax.block_until_ready(bb.extract(img[None])), repeats)))
+            model = run.experts["visual_knn"]
+            scorer = knn.make_stream_scorer(model.bank, k=model.k, top_images=model.top_images,
+                                            refine=model.refine)
+            pt, gt = bb.extract(img[None])
+            rows.append(("jax: k-NN stream scorer, one frame", median_time(
+                lambda: jax.block_until_ready(scorer(pt[0], gt[0])), repeats)))
+        t = ep.num_steps
+        whole = median_time(lambda: pipeline.score_run(run, ep), max(3, repeats // 50))
+        rows.append((f"jax: score_run on one episode / {t} frames", whole / t))
+    print(f"run {run_dir}: experts {list(run.experts)}; device {jax.devices()[0].platform}, "
+          f"{os.cpu_count()} cores; median of {repeats} calls")
+    for name, sec in rows:
+        print(f"{name:<46} | {sec * 1e6:>10.1f} us")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--fused", default=None, metavar="RUN",
+                    help="time a run's fused detector instead")
     args = ap.parse_args()
+    if args.fused:
+        fused(args.fused, args.repeats)
+        return
     rng = np.random.default_rng(0)
     det = gmm.fit_gmr_detector(*make_data(2000, rng), modalities={"force": [0, 1, 2],
                                "distance": [3]}, num_components=3, key=jax.random.key(0))

@@ -19,10 +19,11 @@ from __future__ import annotations
 import os
 
 from ivadjax.deploy._format import FORMAT_VERSION, FORMATS, FormatError, read_any
+from ivadjax.deploy._fused import FusedRuntime, FusedStep
 from ivadjax.deploy._runtime import (GMRRuntime, OnnxGMRRuntime, RuntimeOutput, SkillGMRRuntime,
                                      confidence)
 
-__all__ = ["load", "GMRRuntime", "SkillGMRRuntime", "OnnxGMRRuntime", "RuntimeOutput", "FormatError",
+__all__ = ["load", "FusedRuntime", "FusedStep", "GMRRuntime", "SkillGMRRuntime", "OnnxGMRRuntime", "RuntimeOutput", "FormatError",
            "FORMAT_VERSION", "FORMATS", "confidence"]
 
 
@@ -40,7 +41,9 @@ def load(path, *, format: str | None = None, backend: str = "auto", **overrides)
 
     Returns:
         ``GMRRuntime`` (numpy) or ``OnnxGMRRuntime`` for a GMR detector;
-        ``SkillGMRRuntime`` (``score(x_in, x_out, skill)``) for a per-skill one.
+        ``SkillGMRRuntime`` (``score(x_in, x_out, skill)``) for a per-skill one;
+        ``FusedRuntime`` (``reset()``, ``step(features_t, image_t, skill_t, phase_t)``)
+        for a run's fused detector.
 
     Raises:
         FormatError: newer format version, truncated or edited file (content hash
@@ -51,6 +54,14 @@ def load(path, *, format: str | None = None, backend: str = "auto", **overrides)
         raise ValueError(f"backend must be 'auto', 'numpy' or 'onnx', got {backend!r}")
     doc = read_any(os.fspath(path), format)
     kind = doc["manifest"].get("kind")
+    if kind == "fused":
+        if backend not in ("auto", "numpy"):
+            raise ValueError("a fused export runs in numpy (the backbone in ONNX Runtime); "
+                             "use backend='auto'")
+        rt = FusedRuntime(doc["manifest"], doc["parameters"], doc["arrays"],
+                          onnx_paths=doc["onnx_path"] or {}, node_name=doc["node_name"],
+                          source=os.fspath(path))
+        return rt.with_parameters(**overrides) if overrides else rt
     if kind not in ("gmr", "skill_gmr"):
         raise FormatError(f"{path}: unsupported detector kind {kind!r}")
     if kind == "skill_gmr":

@@ -35,7 +35,7 @@ __all__ = [
     "FORMAT_NAME", "FORMAT_VERSION", "FORMATS", "FormatError", "SUFFIXES",
     "PARAMETER_KEYS", "config_of", "content_hash", "config_hash",
     "write_json", "write_npz", "write_ros2", "write_onnx_dir", "read_any",
-    "ros2_dump", "detect_format",
+    "ros2_dump", "detect_format", "write_fused_onnx_dir", "FUSED_SIDECAR",
 ]
 
 FORMAT_NAME = "ivadjax-gmr-detector"
@@ -58,7 +58,11 @@ CONFIG_KEYS = ("format", "kind", "dtype", "num_inputs", "num_outputs", "num_comp
                "calibration_level", "skill_names")
 # Descriptive manifest fields (not hashed).
 INFO_KEYS = ("format_version", "ivadjax_version", "config_hash", "content_hash",
-             "onnx_sha256")
+             "onnx_sha256", "onnx_graphs")
+# A fused export (``kind: fused``) keeps its whole configuration in one nested field,
+# hashed with the rest; a ROS 2 file holds it as a JSON string.
+FUSED_KEYS = ("fused",)
+FUSED_SIDECAR = "detector.npz"
 
 
 class FormatError(ValueError):
@@ -69,8 +73,10 @@ class FormatError(ValueError):
 # ----------------------------------------------------------------------------- hashing
 
 def config_of(manifest: Mapping[str, Any]) -> dict:
-    """The hashed model configuration: the ``CONFIG_KEYS`` fields of ``manifest``."""
-    return {k: manifest.get(k) for k in CONFIG_KEYS}
+    """The hashed model configuration: the ``CONFIG_KEYS`` fields of ``manifest`` (and
+    ``FUSED_KEYS`` for a fused export)."""
+    keys = CONFIG_KEYS + (FUSED_KEYS if manifest.get("kind") == "fused" else ())
+    return {k: manifest.get(k) for k in keys}
 
 
 def _canonical(obj) -> bytes:
@@ -188,16 +194,32 @@ def write_json(path, manifest, parameters, arrays, *, overwrite=False) -> None:
     _atomic_write(path, _json_bytes(_json_payload(manifest, parameters, arrays)), overwrite)
 
 
-def write_npz(path, manifest, parameters, arrays, *, overwrite=False) -> None:
-    """An npz archive: the arrays, plus ``manifest`` and ``parameters`` as JSON strings
-    (0-d unicode arrays, readable with ``allow_pickle=False``)."""
+def _npz_bytes(manifest, parameters, arrays) -> bytes:
     import io
     buf = io.BytesIO()
     payload = {n: np.asarray(arrays[n]) for n in manifest["array_names"]}
     payload["__manifest__"] = np.array(json.dumps(dict(manifest)))
     payload["__parameters__"] = np.array(json.dumps(_jsonable(parameters)))
     np.savez(buf, **payload)
-    _atomic_write(path, buf.getvalue(), overwrite)
+    return buf.getvalue()
+
+
+def write_npz(path, manifest, parameters, arrays, *, overwrite=False) -> None:
+    """An npz archive: the arrays, plus ``manifest`` and ``parameters`` as JSON strings
+    (0-d unicode arrays, readable with ``allow_pickle=False``)."""
+    _atomic_write(path, _npz_bytes(manifest, parameters, arrays), overwrite)
+
+
+def write_fused_onnx_dir(path, manifest, parameters, arrays, graphs: Mapping[str, bytes], *,
+                         overwrite=False) -> None:
+    """A fused export's folder: ``detector.npz`` (manifest, parameters, arrays) and one
+    ``NAME.onnx`` per graph; ``manifest["onnx_graphs"]`` holds each graph's sha256."""
+    manifest = dict(manifest)
+    manifest["onnx_graphs"] = {n: "sha256:" + hashlib.sha256(b).hexdigest()
+                               for n, b in graphs.items()}
+    files = {f"{n}.onnx": b for n, b in graphs.items()}
+    files[FUSED_SIDECAR] = _npz_bytes(manifest, parameters, arrays)
+    _atomic_dir(path, files, overwrite)
 
 
 def write_onnx_dir(path, manifest, parameters, arrays, onnx_bytes: bytes, *,
@@ -293,7 +315,7 @@ def write_ros2(path, manifest, parameters, arrays, *, node_name=DEFAULT_NODE,
                overwrite=False) -> None:
     """A ROS 2 parameter file; operator parameters first, then the manifest and arrays."""
     flat: dict = {}
-    for k in PARAMETER_KEYS:
+    for k in _parameter_keys(manifest):
         if k in parameters and parameters[k] is not None:
             flat[k] = parameters[k]
     for k, v in manifest.items():
@@ -301,6 +323,8 @@ def write_ros2(path, manifest, parameters, arrays, *, node_name=DEFAULT_NODE,
             continue
         if v is None:
             continue
+        if k in FUSED_KEYS:  # nested configuration: one JSON string parameter
+            v = json.dumps(v, sort_keys=True)
         if k == "array_shapes":  # nested -> flat dims plus one rank per array
             flat["array_ranks"] = [len(sh) for sh in v]
             v = [int(d) for sh in v for d in sh]
@@ -316,11 +340,18 @@ def write_ros2(path, manifest, parameters, arrays, *, node_name=DEFAULT_NODE,
         a = np.asarray(arrays[n])
         flat[n] = a.reshape(-1).astype(np.float64)
         flat[f"{n}_shape"] = list(a.shape)
-    header = (f"# ivadjax GMR detector, format {FORMAT_NAME} v{manifest['format_version']}.\n"
+    header = (f"# ivadjax {manifest.get('kind', 'gmr')} detector, format {FORMAT_NAME} v{manifest['format_version']}.\n"
               "# Lines marked OPERATOR may be edited on the robot; the rest is checked "
               "against content_hash.\n")
     text = header + ros2_dump(node_name, flat, _ROS2_COMMENTS)
     _atomic_write(path, text.encode(), overwrite)
+
+
+def _parameter_keys(manifest) -> tuple:
+    """The operator parameters of an export, in file order."""
+    if manifest.get("kind") == "fused":
+        return tuple((manifest.get("fused") or {}).get("parameter_names", ()))
+    return PARAMETER_KEYS
 
 
 # ----------------------------------------------------------------------------- readers
@@ -444,8 +475,15 @@ def _read_ros2(path):
     if not isinstance(body, Mapping) or not isinstance(body.get("ros__parameters"), Mapping):
         raise FormatError(f"{path}: node {node_name!r} has no ros__parameters mapping")
     flat = dict(body["ros__parameters"])
-    manifest = {k: flat[k] for k in CONFIG_KEYS + INFO_KEYS if k in flat}
+    manifest = {k: flat[k] for k in CONFIG_KEYS + INFO_KEYS + FUSED_KEYS if k in flat}
     _check_version(manifest, path)
+    for k in FUSED_KEYS:
+        if isinstance(manifest.get(k), str):
+            try:
+                manifest[k] = json.loads(manifest[k])
+            except json.JSONDecodeError as err:
+                raise FormatError(f"{path}: parameter {k!r} is not valid JSON "
+                                  f"(truncated or edited file?): {err}") from None
     for k in ("array_names", "array_shapes", "dtype"):
         if k not in manifest:
             raise FormatError(f"{path}: manifest field {k!r} is missing (truncated file?)")
@@ -455,7 +493,7 @@ def _read_ros2(path):
         manifest.setdefault(k, None)
     calib = {k: flat.get(f"calibration_{k}") for k in flat.get("calibration_keys", [])}
     manifest["calibration"] = calib
-    params = {k: flat[k] for k in PARAMETER_KEYS if k in flat}
+    params = {k: flat[k] for k in _parameter_keys(manifest) if k in flat}
     arrays = {}
     for name, shape in zip(manifest["array_names"], manifest["array_shapes"]):
         if name not in flat or f"{name}_shape" not in flat:
@@ -507,6 +545,19 @@ def read_any(path: str, format: str | None = None) -> dict:
         manifest, params, arrays = _read_npz(path)
     elif fmt == "ros2":
         manifest, params, arrays, node_name = _read_ros2(path)
+    elif fmt == "onnx" and os.path.isfile(os.path.join(path, FUSED_SIDECAR)):
+        manifest, params, arrays = _read_npz(os.path.join(path, FUSED_SIDECAR))
+        onnx_path = {}
+        for name, want in (manifest.get("onnx_graphs") or {}).items():
+            p = os.path.join(path, f"{name}.onnx")
+            if not os.path.isfile(p):
+                raise FormatError(f"{path}: ONNX export lacks {name}.onnx")
+            with open(p, "rb") as f:
+                got = "sha256:" + hashlib.sha256(f.read()).hexdigest()
+            if got != want:
+                raise FormatError(f"{p}: ONNX graph hash mismatch (edited or truncated): the "
+                                  f"manifest says {want}, the file hashes to {got}")
+            onnx_path[name] = p
     elif fmt == "onnx":
         side = os.path.join(path, ONNX_SIDECAR)
         onnx_path = os.path.join(path, ONNX_MODEL)

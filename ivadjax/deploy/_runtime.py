@@ -216,6 +216,11 @@ def _factor(w, mu, cov, i):
 
 def _score_core(f, x_in, x_out, thresholds, modalities, alpha):
     """Per-modality ``(dist, eps, conf)`` ``[M, N]`` of checked float64 inputs."""
+    return _score_core_full(f, x_in, x_out, thresholds, modalities, alpha)[:3]
+
+
+def _score_core_full(f, x_in, x_out, thresholds, modalities, alpha):
+    """``(dist, eps, conf)`` ``[M, N]`` and the active component ``[N]`` of every frame."""
     diff = x_in[:, None, :] - f["mu_i"][None]  # [N, K, I]
     z = np.einsum("kij,nkj->nki", f["linv"], diff)
     logits = f["log_norm"][None] - 0.5 * np.einsum("nki,nki->nk", z, z)
@@ -238,7 +243,7 @@ def _score_core(f, x_in, x_out, thresholds, modalities, alpha):
         dists.append(np.sqrt(np.maximum(np.einsum("nm,nm->n", r, sol), 0.0)))
     dist = np.stack(dists)  # [M, N]
     eps = dist / thresholds[:, k]
-    return dist, eps, confidence(eps, alpha)
+    return dist, eps, confidence(eps, alpha), k
 
 
 class GMRRuntime(_Base):

@@ -7,7 +7,9 @@ takes the thresholds and the confidence slope as inputs.
 
 from ivadjax.deploy._format import FORMAT_VERSION, FORMATS, FormatError
 from ivadjax.export._export import detector_payload, export_detector
+from ivadjax.export._fused import backbone_onnx_bytes, coreset_images, fused_payload
 from ivadjax.export._onnx import export_onnx_bytes, factors, scoring_function
 
-__all__ = ["export_detector", "detector_payload", "scoring_function", "export_onnx_bytes",
+__all__ = ["export_detector", "detector_payload", "fused_payload", "backbone_onnx_bytes",
+           "coreset_images", "scoring_function", "export_onnx_bytes",
            "factors", "FORMAT_VERSION", "FORMATS", "FormatError"]

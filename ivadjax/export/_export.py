@@ -10,8 +10,8 @@ import numpy as np
 import ivadjax
 from ivadjax._checks import check_choice
 from ivadjax.deploy._format import (DEFAULT_NODE, FORMAT_NAME, FORMAT_VERSION, FORMATS,
-                                    config_hash, content_hash, write_json, write_npz,
-                                    write_onnx_dir, write_ros2)
+                                    config_hash, content_hash, write_fused_onnx_dir,
+                                    write_json, write_npz, write_onnx_dir, write_ros2)
 from ivadjax.gmm import GMRDetector, SkillGMR
 
 __all__ = ["export_detector", "detector_payload"]
@@ -165,8 +165,10 @@ def _format_from_path(path: str) -> str:
 def export_detector(detector: GMRDetector, path, *, format: str | None = None,
                     overwrite: bool = False, calibration=None, input_names=None,
                     output_names=None, input_units=None, output_units=None,
-                    node_name: str = DEFAULT_NODE, extra_stats=None) -> str:
-    """Writes a fitted GMR detector for ``ivadjax.deploy.load``.
+                    node_name: str = DEFAULT_NODE, extra_stats=None,
+                    coreset_ratio: float | None = None, key=None) -> str:
+    """Writes a fitted GMR detector, or a run's whole fused detector, for
+    ``ivadjax.deploy.load``.
 
     Formats:
 
@@ -185,7 +187,10 @@ def export_detector(detector: GMRDetector, path, *, format: str | None = None,
 
     Args:
         detector: a fitted ``ivadjax.gmm.GMRDetector``, or a ``SkillGMR`` (per-skill
-            detectors; not for ``onnx``; loads as ``SkillGMRRuntime``).
+            detectors; not for ``onnx``; loads as ``SkillGMRRuntime``), or a loaded run
+            (``ivadjax.pipeline.load_run``): its fused detector (``kind: fused``; loads as
+            ``FusedRuntime``; a run with a visual k-NN expert needs ``onnx``, which adds
+            the backbone graph ``backbone.onnx`` beside ``detector.npz``).
         path: the file (ros2 ``.yaml``, ``.json``, ``.npz``) or folder (onnx).
         format: ``"ros2" | "json" | "npz" | "onnx"``; default from the suffix of ``path``.
         overwrite: replace an existing export.
@@ -198,6 +203,9 @@ def export_detector(detector: GMRDetector, path, *, format: str | None = None,
         node_name: the ROS 2 node the parameter file is for.
         extra_stats: further JSON-serialisable statistics for the manifest (e.g. the
             achieved false-alarm rate on fresh data).
+        coreset_ratio: a run's export only: keep this fraction of the visual memory
+            bank's images (greedy k-center on their global descriptors).
+        key: PRNG key of that coreset (default ``jax.random.key(0)``).
 
     Returns:
         ``path`` as a string.
@@ -208,11 +216,39 @@ def export_detector(detector: GMRDetector, path, *, format: str | None = None,
     """
     path = os.fspath(path)
     fmt = _format_from_path(path) if format is None else check_choice("format", format, FORMATS)
+    from ivadjax.export._fused import fused_payload, is_run
+
+    if is_run(detector):
+        if os.path.lexists(path) and not overwrite:
+            raise FileExistsError(f"{path!r} exists; pass overwrite=True to replace it")
+        manifest, parameters, arrays, graphs = fused_payload(
+            detector, coreset_ratio=coreset_ratio, key=key, calibration=calibration,
+            onnx=fmt == "onnx")
+        _write(fmt, path, manifest, parameters, arrays, node_name, overwrite,
+               lambda: write_fused_onnx_dir(path, manifest, parameters, arrays, graphs,
+                                            overwrite=overwrite))
+        return path
+    if coreset_ratio is not None:
+        raise ValueError("coreset_ratio applies to a run's fused export only")
     manifest, parameters, arrays = detector_payload(
         detector, calibration=calibration, input_names=input_names, output_names=output_names,
         input_units=input_units, output_units=output_units, extra_stats=extra_stats)
     if os.path.lexists(path) and not overwrite:
         raise FileExistsError(f"{path!r} exists; pass overwrite=True to replace it")
+    if fmt == "onnx" and isinstance(detector, SkillGMR):
+        raise ValueError("format='onnx' supports a GMRDetector only; export a SkillGMR as "
+                         "ros2, json or npz")
+
+    def onnx_dir():
+        from ivadjax.export._onnx import export_onnx_bytes
+        write_onnx_dir(path, manifest, parameters, arrays, export_onnx_bytes(detector),
+                       overwrite=overwrite)
+
+    _write(fmt, path, manifest, parameters, arrays, node_name, overwrite, onnx_dir)
+    return path
+
+
+def _write(fmt, path, manifest, parameters, arrays, node_name, overwrite, onnx_dir):
     if fmt == "ros2":
         if not node_name or not str(node_name).replace("_", "").isalnum():
             raise ValueError(f"node_name must be a ROS 2 name (letters, digits, _), got {node_name!r}")
@@ -222,10 +258,4 @@ def export_detector(detector: GMRDetector, path, *, format: str | None = None,
     elif fmt == "npz":
         write_npz(path, manifest, parameters, arrays, overwrite=overwrite)
     else:
-        if isinstance(detector, SkillGMR):
-            raise ValueError("format='onnx' supports a GMRDetector only; export a SkillGMR as "
-                             "ros2, json or npz")
-        from ivadjax.export._onnx import export_onnx_bytes
-        write_onnx_dir(path, manifest, parameters, arrays, export_onnx_bytes(detector),
-                       overwrite=overwrite)
-    return path
+        onnx_dir()

@@ -1,0 +1,86 @@
+"""``ivadjax calibrate RUN`` and ``ivadjax export RUN`` on a small run folder."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ivadjax import cli
+from ivadjax import pipeline as P
+from ivadjax.deploy import FusedRuntime, SkillGMRRuntime, load
+
+from test_deploy_fused import quick_run
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return quick_run(str(tmp_path_factory.mktemp("runs") / "gmr"))
+
+
+def _err(capsys):
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # after any progress bars
+    assert err.startswith("ivadjax: error: ") and "\n" not in err, err
+    return err
+
+
+def test_calibrate_writes_the_calibrated_detector_into_the_run(run_dir, capsys):
+    rc = cli.main(["calibrate", run_dir, "--false-alarm-rate", "0.25", "--per", "episode",
+                   "--episodes", "4", "--check-episodes", "4"])
+    assert rc == 0
+    folder = os.path.join(run_dir, "calibrated")
+    assert sorted(os.listdir(folder)) == ["calibration.json", "gmr.npz"]
+    stats = json.load(open(os.path.join(folder, "calibration.json")))
+    assert stats["false_alarm_rate"] == 0.25 and stats["level"] == "episode"
+    assert stats["calibration_episodes"] == 4 and stats["achieved_trials"] == 4
+    lo, hi = stats["achieved_interval_95"]
+    assert lo <= stats["achieved_false_alarm_rate"] <= hi
+    model, saved = P.load_calibrated(run_dir)
+    run = P.load_run(run_dir)
+    # one episode-level factor on every threshold: the ratio is constant
+    ratio = np.asarray(model.detectors.d_max) / np.asarray(run.experts["gmr"].detectors.d_max)
+    np.testing.assert_allclose(ratio, ratio.flat[0], rtol=1e-5)
+    assert saved == stats
+    capsys.readouterr()
+    # never overwritten silently
+    assert cli.main(["calibrate", run_dir, "--false-alarm-rate", "0.25"]) == 2
+    assert "exists" in _err(capsys)
+    # too few episodes for the rate: a one-line error saying how many are needed
+    assert cli.main(["calibrate", run_dir, "--false-alarm-rate", "0.01", "--episodes", "3",
+                     "--check-episodes", "0", "--overwrite"]) == 2
+    assert "99" in _err(capsys)
+    assert cli.main(["calibrate", run_dir, "--false-alarm-rate", "1.5"]) == 2
+    assert "false_alarm_rate" in _err(capsys)
+
+
+@pytest.mark.parametrize("fmt,name", [("ros2", "f.yaml"), ("json", "f.json"), ("npz", "f.npz")])
+def test_export_writes_every_format(run_dir, tmp_path, capsys, fmt, name):
+    out = str(tmp_path / name)
+    assert cli.main(["export", run_dir, "--format", fmt, "--out", out]) == 0
+    rt = load(out)
+    assert isinstance(rt, FusedRuntime) and rt.gate_inputs == ["gmr_force", "gmr_distance"]
+    capsys.readouterr()
+    assert cli.main(["export", run_dir, "--format", fmt, "--out", out]) == 2
+    assert "exists" in _err(capsys)
+    assert cli.main(["export", run_dir, "--format", fmt, "--out", out, "--overwrite"]) == 0
+
+
+def test_export_of_the_calibrated_gmr_expert(run_dir, tmp_path, capsys):
+    if P.load_calibrated(run_dir) is None:
+        cli.main(["calibrate", run_dir, "--false-alarm-rate", "0.25", "--episodes", "4",
+                  "--check-episodes", "0"])
+    model, stats = P.load_calibrated(run_dir)
+    out = str(tmp_path / "gmr.yaml")
+    assert cli.main(["export", run_dir, "--format", "ros2", "--detector", "gmr",
+                     "--out", out]) == 0
+    rt = load(out)
+    assert isinstance(rt, SkillGMRRuntime)
+    assert rt.false_alarm_rate == pytest.approx(stats["false_alarm_rate"])
+    np.testing.assert_allclose(rt.thresholds, np.asarray(model.detectors.d_max), rtol=1e-6)
+    capsys.readouterr()
+    assert cli.main(["export", run_dir, "--format", "npz", "--out", str(tmp_path / "c.npz"),
+                     "--coreset-ratio", "2"]) == 2
+    assert "--coreset-ratio" in _err(capsys)
+    assert cli.main(["export", str(tmp_path), "--format", "npz",
+                     "--out", str(tmp_path / "x.npz")]) == 2
+    assert "not a run folder" in _err(capsys)
