@@ -10,6 +10,8 @@ of the algorithms"); gin binds them from outside. The configurables are:
   ``ivadjax.gmm.fit_skill_gmr``, e.g. ``gmr.num_components = 2``);
 - ``train_gate``: ``ivadjax.moe.train_gate`` (hidden size, layers, learning rate,
   batch size, patience, onset weighting...);
+- ``run_recording_experiment``: ``ivadjax.pipeline.run_recording_experiment`` (the
+  ``'recording'`` kind: experts fitted on a recording's successful runs);
 - ``train``: ``train.experiment`` names the kind of experiment a config runs
   (``EXPERIMENTS``; default ``'moe'``).
 
@@ -27,6 +29,7 @@ from typing import Sequence
 import gin
 
 __all__ = ["parse", "experiments_dir", "experiment", "run_experiment", "train_gate",
+           "run_recording_experiment",
            "expert_fits", "operative_config", "bound_task", "bound_arguments",
            "prepare_experiment", "config_text"]
 
@@ -153,6 +156,27 @@ def _run_patrol(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
 EXPERIMENTS["patrol"] = _run_patrol
 
 
+def _register_recording():
+    from ivadjax import pipeline
+
+    return gin.external_configurable(pipeline.run_recording_experiment,
+                                     name="run_recording_experiment")
+
+
+run_recording_experiment = _register_recording()
+
+
+def _run_recording(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
+    # the experts fitted on a recording's successful runs (experiments/recordings/)
+    return run_recording_experiment(out_dir, overwrite=overwrite, fit_fns=expert_fits,
+                                    **overrides)
+
+
+EXPERIMENTS["recording"] = _run_recording
+#: Kinds that write scored episodes to MCAP (``mcap_episodes``, ``--mcap N``).
+MCAP_KINDS = ("moe", "recording")
+
+
 def _train(experiment: str = "moe") -> str:
     """The experiment kind of the parsed config (bound as ``train.experiment``)."""
     return experiment
@@ -166,6 +190,9 @@ def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
     kind = _train_settings()
     if kind not in EXPERIMENTS:
         raise ValueError(f"train.experiment must be one of {sorted(EXPERIMENTS)}, got {kind!r}")
+    if overrides.get("mcap_episodes") and kind not in MCAP_KINDS:
+        raise ValueError(f"--mcap applies to the experiment kinds {list(MCAP_KINDS)}; the "
+                         f"config runs {kind!r}")
     return EXPERIMENTS[kind](out_dir, overwrite=overwrite, **overrides)
 
 

@@ -236,3 +236,40 @@ def test_experiment_bad_arguments(tmp_path, kw, match):
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         P.run_experiment(str(tmp_path / "x"), **args)
+
+
+def test_selection_rule_prefers_accuracy_then_earliness():
+    from ivadjax.pipeline._experiment import _choose
+
+    def row(c, d, e=0):
+        return {"criterion": c, "validation_event_delay": d,
+                "validation_early_false_alarms": e}
+
+    # the earliest among the equally accurate (within 0.01), not the most accurate
+    assert _choose([row(0.90, 0.30), row(0.895, 0.10), row(0.80, 0.0)]) == 1
+    # a less accurate but earlier setting is not chosen
+    assert _choose([row(0.90, 0.30), row(0.85, 0.0)]) == 0
+    # equal delay: fewer early false alarms
+    assert _choose([row(0.90, 0.1, 3), row(0.90, 0.1, 1)]) == 1
+    # no detection at all (NaN delay) counts as latest
+    assert _choose([row(0.90, float("nan")), row(0.899, 0.5)]) == 1
+
+
+def test_decision_threshold_is_chosen_on_validation(synthetic_fit):
+    from ivadjax.pipeline._experiment import select_gate
+
+    splits, fitted, scores, _ = synthetic_fit
+    val = P.score_experts(fitted, splits["validation"], CTX)
+    gate, _, sel = select_gate(scores["gate_train"], splits["gate_train"], val,
+                               splits["validation"], key=jax.random.key(1), window=4,
+                               gate_params={"epochs": 10},
+                               candidates={"decision_threshold": [0.3, 0.5]})
+    assert [c["params"]["decision_threshold"] for c in sel["candidates"]] == [0.3, 0.5]
+    assert gate.decision_threshold == sel["chosen"]["decision_threshold"]
+    prob = np.asarray(P.fuse(scores["test"], splits["test"], gate)["gate"].prob)
+    np.testing.assert_array_equal(P.fuse(scores["test"], splits["test"], gate)["preds"]["gate"],
+                                  prob > gate.decision_threshold)
+    with pytest.raises(ValueError, match="decision_threshold"):
+        select_gate(scores["gate_train"], splits["gate_train"], val, splits["validation"],
+                    key=jax.random.key(1), window=4, gate_params={"epochs": 1},
+                    candidates={"decision_threshold": [1.5]})

@@ -234,7 +234,8 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
     cfg: dict = {"task": run.manifest.get("task"), "experts": list(run.experts),
                  "window": int(run.manifest["window"])}
     arrays: dict = {}
-    params: dict = {"decision_threshold": 0.5, "window": int(run.manifest["window"])}
+    params: dict = {"decision_threshold": float(run.gate.decision_threshold) if run.gate is not None
+                    else 0.5, "window": int(run.manifest["window"])}
     graphs: dict = {}
     feature_names, skill_names = None, None
     if "gmr" in run.experts:

@@ -63,6 +63,8 @@ class Gate:
         hidden, kernel, layers: static network sizes.
         num_groups: static threshold groups per input (``G = max(num_groups)``).
         alpha_index: static, per input the index of its slope in ``log_alpha``.
+        decision_threshold: static, an alarm when the fused probability exceeds it
+            (0.5 after training; a validation split may choose another).
     """
 
     params: dict
@@ -73,6 +75,7 @@ class Gate:
     layers: int = flax.struct.field(pytree_node=False, default=2)
     num_groups: tuple = flax.struct.field(pytree_node=False, default=())
     alpha_index: tuple = flax.struct.field(pytree_node=False, default=())
+    decision_threshold: float = flax.struct.field(pytree_node=False, default=0.5)
 
     @property
     def net(self) -> CausalGateNet:
@@ -85,7 +88,7 @@ class GateOutput(NamedTuple):
 
     Attributes:
         prob: ``[B, T]`` fused anomaly probability.
-        pred: ``[B, T]`` ``prob > 0.5``.
+        pred: ``[B, T]`` ``prob > gate.decision_threshold``.
         weights: ``[B, T, E]`` mixture weights over experts.
         expert_prob: ``[B, T, E]`` calibrated per-expert probabilities ``p_e``.
     """
@@ -439,7 +442,7 @@ def gate_predict(gate: Gate, eps, phase, skill, groups=None) -> GateOutput:
     else:
         groups, _ = _check_groups(groups, _num_groups(gate), eps.shape)
     prob, w, p = _predict(gate, eps, groups, phase, skill)
-    return GateOutput(prob=prob, pred=prob > 0.5, weights=w, expert_prob=p)
+    return GateOutput(prob=prob, pred=prob > gate.decision_threshold, weights=w, expert_prob=p)
 
 
 def _num_groups(gate: Gate) -> tuple:

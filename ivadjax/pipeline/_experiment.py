@@ -10,6 +10,7 @@ and saves the run folder (``ivadjax/pipeline/_runs.py``).
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import time
 from typing import Callable, Mapping, NamedTuple, Optional, Sequence
@@ -24,7 +25,7 @@ from ivadjax.pipeline import _runs
 from ivadjax.pipeline._experts import Context, check_experts, get_expert, task_features
 from ivadjax.pipeline._fuse import (fit_experts, fit_fusion, fuse, gate_inputs, method_preds,
                                     rescore_experts, scaled_models, score_experts, write_back)
-from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes, without_kind
+from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes
 
 __all__ = ["run_experiment", "prepare_experiment", "Prepared", "DEFAULT_SIZES",
            "select_gate"]
@@ -57,10 +58,32 @@ def _criterion(m: Mapping) -> float:
     return 0.5 * (m["f1"] + m["f1_at_50"])
 
 
+#: Validation settings within this much of the best criterion count as equally
+#: accurate; among them the earliest (lowest event delay) is chosen.
+CRITERION_TOLERANCE = 0.01
+
+
+def _choose(tried: Sequence[Mapping]) -> int:
+    """Index of the chosen candidate: accuracy first (mean of F1 and F1@50), then the
+    lowest event delay, then the fewest early false alarms."""
+    top = max(t["criterion"] for t in tried)
+    near = [i for i, t in enumerate(tried) if t["criterion"] >= top - CRITERION_TOLERANCE]
+    delay = lambda i: tried[i]["validation_event_delay"]  # noqa: E731
+    key = lambda i: (delay(i) if delay(i) is not None and math.isfinite(delay(i)) else math.inf,  # noqa: E731
+                     tried[i]["validation_early_false_alarms"], -tried[i]["criterion"])
+    return min(near, key=key)
+
+
 def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
                 gate_params: Mapping, candidates: Mapping[str, Sequence],
                 train_gate: Optional[Callable] = None):
     """Trains one gate per candidate setting and keeps the best on validation.
+
+    The candidates may include ``decision_threshold`` (the fused probability above
+    which the gate alarms): it needs no training, every trained gate is tried at
+    each value. The rule (:func:`_choose`): the most accurate on validation (mean
+    of F1 and F1@50 after the causal filter, within ``CRITERION_TOLERANCE``), then
+    the earliest (event delay), then the fewest early false alarms.
 
     Args:
         train_scores, train_ep: expert scores on the gate-training episodes.
@@ -75,21 +98,33 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
         ``(gate, history, selection)`` where ``selection`` lists each candidate's
         validation metrics and names the chosen one.
     """
-    tried = []
-    best = None
+    candidates = dict(candidates)
+    thresholds = [float(t) for t in candidates.pop("decision_threshold", [0.5])]
+    for t in thresholds:
+        if not 0.0 < t < 1.0:
+            raise ValueError(f"gate_candidates['decision_threshold'] values must be in (0, 1), "
+                             f"got {t}")
+    tried, gates = [], []
     for cand in _grid(candidates) or [{}]:
         gate, hist = fit_fusion(train_scores, train_ep, key=key, train_gate=train_gate,
                                 **{**dict(gate_params), **cand})
-        res = E.evaluate({"gate": fuse(val_scores, val_ep, gate)["preds"]["gate"]}, val_ep,
-                         window=window, offline_column=False)["gate"]
-        score = _criterion(res)
-        tried.append({"params": cand, "validation_f1": res["f1"],
-                      "validation_f1_at_50": res["f1_at_50"],
-                      "validation_event_delay": res["event_delay"], "criterion": score})
-        if best is None or score > best[0] + 1e-12:
-            best = (score, gate, hist, cand)
-    return best[1], best[2], {"chosen": best[3], "candidates": tried,
-                              "criterion": "mean of F1 and F1@50 on the validation split"}
+        prob = np.asarray(fuse(val_scores, val_ep, gate)["gate"].prob)
+        for thr in thresholds:
+            res = E.evaluate({"gate": prob > thr}, val_ep, window=window,
+                             offline_column=False)["gate"]
+            tried.append({"params": {**cand, "decision_threshold": thr},
+                          "validation_f1": res["f1"], "validation_f1_at_50": res["f1_at_50"],
+                          "validation_event_delay": res["event_delay"],
+                          "validation_early_false_alarms": res["early_false_alarms"],
+                          "criterion": _criterion(res)})
+            gates.append((gate, hist, thr))
+    i = _choose(tried)
+    gate, hist, thr = gates[i]
+    return gate.replace(decision_threshold=thr), hist, {
+        "chosen": tried[i]["params"], "candidates": tried,
+        "criterion": ("on the validation split: mean of F1 and F1@50 within "
+                      f"{CRITERION_TOLERANCE} of the best, then the lowest event delay, then "
+                      "the fewest early false alarms")}
 
 
 def _tradeoffs(scores, models, episodes, gate, window, scales):
@@ -254,7 +289,8 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    tradeoff_scales: Sequence[float] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25,
                                                        1.5, 1.75, 2.0),
                    overwrite: bool = False, fit_fns: Optional[Mapping[str, Callable]] = None,
-                   train_gate: Optional[Callable] = None, log: Callable = print) -> dict:
+                   train_gate: Optional[Callable] = None, mcap_episodes: int = 0,
+                   log: Callable = print) -> dict:
     """Runs one experiment and writes its run folder.
 
     Args:
@@ -278,12 +314,15 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
         overwrite: replace an existing run folder.
         fit_fns, train_gate: replacements of the experts' ``fit`` and of ``train_gate``
             (the command line passes the gin-configured ones).
+        mcap_episodes: test episodes written with every method's per-frame outputs to
+            ``RUN/mcap/episode_XXX.mcap`` (``ivadjax.pipeline.write_episode_mcaps``).
         log: where progress lines go.
 
     Returns:
         The metrics written to ``metrics.json``.
     """
     plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
+    mcap_episodes = check_int("mcap_episodes", mcap_episodes, minimum=0)
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     clock = _Clock()
     prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
@@ -292,11 +331,12 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     return _finish(prep, tmp, out_dir, gate_params=gate_params,
                    gate_candidates=gate_candidates, tradeoff_scales=tradeoff_scales,
                    expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
-                   clock=clock, log=log)
+                   clock=clock, log=log, mcap_episodes=mcap_episodes)
 
 
 def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
-            tradeoff_scales, expert_params, fit_fns, train_gate, clock, log) -> dict:
+            tradeoff_scales, expert_params, fit_fns, train_gate, clock, log,
+            mcap_episodes: int = 0) -> dict:
     """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
     evaluation, generalisation, and the run folder."""
     task, seed, sizes, experts, window, held = (prep.task, prep.seed, prep.sizes, prep.experts,
@@ -349,6 +389,12 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
                    window=window, gate_inputs=names,
                    extra={"seed": seed, "sizes": sizes, "holdout": held,
                           "gate_selection": selection["chosen"]})
+    if mcap_episodes:
+        from ivadjax.pipeline._recording import method_outputs, write_episode_mcaps
+
+        paths = write_episode_mcaps(os.path.join(tmp, "mcap"), test,
+                                    method_outputs(fused, window=window), mcap_episodes)
+        metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
     metrics["profile_seconds"] = dict(clock.seconds)
     table = R.table_markdown({task: {m: metrics[m] for m in fused["preds"]}})
@@ -377,27 +423,51 @@ def _plots(folder, test, fused, names):
                             shown, g, names)
 
 
+def _take_scores(scores, index) -> dict:
+    """Expert scores of the episodes at ``index`` (int array over B)."""
+    pick = lambda a: None if a is None else np.asarray(a)[index]  # noqa: E731
+    out = {}
+    for n, s in scores.items():
+        out[n] = s._replace(
+            output=type(s.output)(*(pick(f) for f in s.output)),
+            parts={p: type(o)(*(pick(f) for f in o)) for p, o in s.parts.items()},
+            groups=None if s.groups is None else {p: pick(g) for p, g in s.groups.items()})
+    return out
+
+
 def _generalisation(splits, scores, fitted, experts, held, ctx, key, window, expert_params,
                     fit_fns, gate_params, chosen, train_gate):
     """Every learned part refitted without the held-out kind; tested on that kind
-    plus the normal test episodes. Experts fitted on normal data only are reused."""
+    plus the normal test episodes. Experts fitted on normal data only are reused, and
+    so are their scores."""
     learned = [n for n in experts
                if any(s not in ("demos", "calibration") for s in get_expert(n).splits)]
-    sub = {s: without_kind(ep, held) if s not in ("demos", "calibration", "test") else ep
-           for s, ep in splits.items()}
+    keep = {s: np.flatnonzero(np.asarray(ep.anomaly) != ep.anomaly_names.index(held))
+            for s, ep in splits.items() if s not in ("demos", "calibration", "test")}
+    sub = {s: take_episodes(ep, keep[s]) if s in keep else ep for s, ep in splits.items()}
     refit = dict(fitted)
     if learned:
         refit.update(fit_experts(sub, learned, key=split_key(key, "experts_holdout"),
                                  context=ctx, params=expert_params, fit_fns=fit_fns))
-    tr = score_experts(refit, sub["gate_train"], ctx)
+
+    def rescore(split, episodes, index):
+        reused = _take_scores({n: s for n, s in scores[split].items() if n not in learned},
+                              index)
+        new = score_experts({n: refit[n] for n in learned}, episodes, ctx)
+        return {n: reused[n] if n in reused else new[n] for n in experts}
+
+    tr = rescore("gate_train", sub["gate_train"], keep["gate_train"])
+    params = dict(chosen)
+    threshold = params.pop("decision_threshold", 0.5)
     gate_h, _ = fit_fusion(tr, sub["gate_train"], key=split_key(key, "gate_holdout"),
-                           train_gate=train_gate, **{**dict(gate_params or {}), **chosen})
+                           train_gate=train_gate, **{**dict(gate_params or {}), **params})
+    gate_h = gate_h.replace(decision_threshold=threshold)
     test = splits["test"]
     h = test.anomaly_names.index(held)
-    sel = np.isin(np.asarray(test.anomaly), [0, h])
+    sel = np.flatnonzero(np.isin(np.asarray(test.anomaly), [0, h]))
     test_sel = take_episodes(test, sel)
-    unseen = fuse(score_experts(refit, test_sel, ctx), test_sel, gate_h)["preds"]
+    unseen = fuse(rescore("test", test_sel, sel), test_sel, gate_h)["preds"]
     seen = {m: p[sel] for m, p in fuse(scores["test"], test, None)["preds"].items()}
     res = E.evaluate({"gate_without_kind": unseen["gate"], "wta_without_kind": unseen["wta"],
                       "wta": seen["wta"]}, test_sel, window=window, offline_column=False)
-    return {"held_out": held, "test_episodes": int(sel.sum()), "refitted": learned, **res}
+    return {"held_out": held, "test_episodes": int(sel.size), "refitted": learned, **res}

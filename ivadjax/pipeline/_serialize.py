@@ -13,10 +13,11 @@ import dataclasses
 import importlib
 import json
 import os
-import tempfile
 from typing import Any, Mapping
 
 import numpy as np
+
+from ivadjax.deploy._format import _atomic_write
 
 __all__ = ["encode", "decode", "save_tree", "load_tree", "atomic_write_bytes"]
 
@@ -110,18 +111,10 @@ def _tuplify(v):
 
 
 def atomic_write_bytes(path: str, data: bytes) -> None:
-    """Writes ``data`` to ``path`` through a temporary file in the same folder."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    """Writes ``data`` to ``path`` through a temporary file in the same folder (the
+    export's writer, ``ivadjax/deploy/_format.py``), replacing an older file."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    _atomic_write(path, data, overwrite=True)
 
 
 def save_tree(path: str, obj) -> None:
