@@ -18,6 +18,9 @@ Each stage is a plain function over typed results, testable on tiny episodes:
   resume an interrupted run, and a vmapped form for sweeps.
 - ``run_experiment`` (``_experiment``): all of it for one task, into a run folder;
   ``prepare_experiment`` its first stage (splits, expert fits, scores: ``Prepared``).
+- ``run_recording_experiment`` (``_recording``): the experts fitted on a recording's
+  successful runs (MCAP or voraus-AD) and evaluated on the rest; ``write_episode_mcaps``
+  and ``method_outputs`` write scored episodes to MCAP (``--mcap N``).
 
 Sweeps over gin bindings drive these stages from above the config module:
 ``ivadjax/_sweep.py`` (``ivadjax sweep``).
@@ -31,6 +34,9 @@ from ivadjax.pipeline._experts import (DEFAULT_FEATURES, Context, ExpertScores, 
                                        expert_names, get_expert, register_expert)
 from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
 from ivadjax.pipeline._patrol import run_patrol_study
+from ivadjax.pipeline._recording import (load_recording, mcap_selection, method_outputs,
+                                        recording_splits, run_recording_experiment,
+                                        write_episode_mcaps, write_sim_recording)
 from ivadjax.pipeline._report import table_markdown
 from ivadjax.pipeline._runs import Run, load_expert_outputs, load_run, save_run, score_run
 from ivadjax.pipeline._splits import (SPLITS, simulate_splits, split_key, take_episodes,
@@ -47,4 +53,6 @@ __all__ = [
     "TrainConfig", "TrainState", "fit", "init_state", "make_optimizer",
     "DEFAULT_SIZES", "run_experiment", "select_gate", "prepare_experiment", "Prepared",
     "calibrate_run", "load_calibrated", "run_patrol_study",
+    "run_recording_experiment", "load_recording", "recording_splits", "write_sim_recording",
+    "method_outputs", "mcap_selection", "write_episode_mcaps",
 ]
