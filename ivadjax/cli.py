@@ -44,12 +44,19 @@ def _write_beside(run_dir: str, log: _Log) -> None:
         f.write("\n".join(log.lines) + "\n")
 
 
-def _run_config(files, params, out: str, overwrite: bool) -> dict:
+def _check_mcap(n) -> dict:
+    if n < 0:
+        raise ValueError(f"--mcap must be >= 0, got {n}")
+    return {"mcap_episodes": n} if n else {}
+
+
+def _run_config(files, params, out: str, overwrite: bool, mcap: int = 0) -> dict:
     from ivadjax import _config
 
+    extra = _check_mcap(mcap)
     _config.parse(files, params)
     log = _Log()
-    metrics = _config.experiment(out, overwrite=overwrite, log=log)
+    metrics = _config.experiment(out, overwrite=overwrite, log=log, **extra)
     _write_beside(out, log)
     return metrics
 
@@ -68,7 +75,7 @@ def _cmd_demo(args) -> int:
         # --seed and the task are gin bindings, so each run's operative config
         # reproduces it.
         params = [*args.gin_param, *_seed_binding(args.seed), f"run_experiment.task = '{task}'"]
-        return _run_config([base, *args.gin], params, out, args.overwrite)
+        return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap)
 
     _demo.run_demo(args.out, run_task, tasks=args.tasks, overwrite=args.overwrite)
     print(f"results written to {args.out}/ (metrics.json, table.md; one run folder per task)")
@@ -78,7 +85,7 @@ def _cmd_demo(args) -> int:
 def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)], out,
-                args.overwrite)
+                args.overwrite, args.mcap)
     print(f"run written to {out}/ (run.json, metrics.json, table.md, models/, plots/, "
           "expert_outputs/, operative_config.gin, log.txt)")
     return 0
@@ -86,6 +93,8 @@ def _cmd_train(args) -> int:
 
 def _cmd_eval(args) -> int:
     if args.target == "folder":
+        if args.mcap:
+            raise ValueError("--mcap applies to re-scoring a run folder, not to eval folder")
         if not args.root:
             raise ValueError("eval folder needs the folder: ivadjax eval folder ROOT --out DIR")
         return _cmd_eval_folder(args)
@@ -98,6 +107,7 @@ def _cmd_eval_run(args) -> int:
     from ivadjax import pipeline, sim
     from ivadjax.pipeline._runs import write_json
 
+    _check_mcap(args.mcap)
     run = pipeline.load_run(args.target)
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -112,8 +122,12 @@ def _cmd_eval_run(args) -> int:
     res = pipeline.score_run(run, episodes)
     metrics = pipeline.evaluate(res["preds"], episodes, window=run.manifest["window"])
     os.makedirs(out, exist_ok=True)
+    if args.mcap:
+        metrics["mcap"] = [os.path.relpath(p, out) for p in pipeline.write_episode_mcaps(
+            os.path.join(out, "mcap"), episodes,
+            pipeline.method_outputs(res, window=run.manifest["window"]), args.mcap)]
     write_json(os.path.join(out, "metrics.json"), metrics)
-    table = pipeline.table_markdown({run.manifest["task"]: metrics})
+    table = pipeline.table_markdown({run.manifest["task"]: {m: metrics[m] for m in res["preds"]}})
     with open(os.path.join(out, "table.md"), "w") as f:
         f.write(table)
     print(table)
@@ -238,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     d.add_argument("--tasks", nargs="+", default=["box_grasp", "pour"])
     d.add_argument("--overwrite", action="store_true", help="replace earlier results")
+    d.add_argument("--mcap", type=int, default=0, metavar="N",
+                   help="write N test episodes (round-robin over anomaly kinds) "
+                   "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
     _add_gin(d)
     d.set_defaults(func=_cmd_demo)
 
@@ -246,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default=None, help="run folder (default runs/CONFIG_NAME)")
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
+    t.add_argument("--mcap", type=int, default=0, metavar="N",
+                   help="write N test episodes (round-robin over anomaly kinds) "
+                   "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
     _add_gin(t)
     t.set_defaults(func=_cmd_train)
 
@@ -258,6 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=100,
                    help="new simulated episodes of the run's task (default 100)")
     e.add_argument("--seed", type=int, default=1, help="seed of the new episodes (default 1)")
+    e.add_argument("--mcap", type=int, default=0, metavar="N",
+                   help="write N re-scored episodes (round-robin over anomaly kinds) "
+                   "with every method's per-frame outputs to OUT/mcap/episode_XXX.mcap")
     e.add_argument("--overwrite", action="store_true")
     e.add_argument("--backbone", default="mobilenet_v2")
     e.add_argument("--weights", default="imagenet",
