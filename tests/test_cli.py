@@ -34,8 +34,9 @@ def demo_dir(tmp_path_factory):
 def test_demo_writes_results(demo_dir):
     out = demo_dir
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["box_grasp"]["methods"] == ["gate", "wta", "gmr", "visual_knn",
-                                               "stage_classifier"]
+    assert metrics["box_grasp"]["methods"] == [
+        "gate", "wta", "wta_calibrated", "gmr", "gmr_calibrated", "visual_knn",
+        "visual_knn_calibrated", "stage_classifier"]
     for method in metrics["box_grasp"]["methods"]:
         m = metrics["box_grasp"][method]
         for name in ("accuracy", "precision", "recall", "f1", "f1_at_50", "delay",
