@@ -564,6 +564,27 @@ def test_write_mcap_channels_for_foxglove(tmp_path):
     assert "episode 1" in logs[0].message and logs[0].level == 3  # WARNING
 
 
+def test_write_mcap_outlines_segmentation_masks(tmp_path):
+    from mcap_protobuf.decoder import DecoderFactory
+
+    ep = _episodes()
+    seg = np.zeros(ep.frames.shape[:4], np.uint8)
+    seg[1, 2, 2:5, 3:7] = 2  # a 3 x 4 block of class 2 in episode 1's third frame
+    ep = ep.replace(segmentation=seg, segmentation_names=("background", "table", "hazard"))
+    path = io.write_mcap(tmp_path / "seg.mcap", ep)
+    topics = io.mcap_topics(path)
+    assert topics["/camera/masks"].schema_name == "foxglove.ImageAnnotations"
+    assert topics["/camera/masks"].message_count == 8  # one per camera frame
+    with open(path, "rb") as fh:
+        rd = make_reader(fh, decoder_factories=[DecoderFactory()])
+        msgs = [m for _, _, _, m in rd.iter_decoded_messages(topics=["/camera/masks"])]
+    drawn = [m for m in msgs if len(m.points)]
+    assert len(drawn) == 1 and [t.text for t in drawn[0].texts] == ["hazard"]
+    xs = sorted({p.x for p in drawn[0].points[0].points})
+    ys = sorted({p.y for p in drawn[0].points[0].points})
+    assert (xs[0], xs[-1], ys[0], ys[-1]) == (3.0, 6.0, 2.0, 4.0)  # the block's corners
+
+
 def test_round_trip_features_frames_and_decisions(tmp_path):
     import jax
 

@@ -32,6 +32,7 @@ TOPICS = {
     "tf": "/tf",
     "camera": "/camera/image",
     "overlay": "/camera/annotations",
+    "masks": "/camera/masks",
     "expert": "/ivadjax/expert/",  # + expert name
     "alarms": "/ivadjax/alarms",
 }
@@ -131,6 +132,8 @@ def write_mcap(path, episodes, outputs=None, *, joint_features: Optional[Sequenc
     * ``/camera/image``: ``foxglove.CompressedImage`` of every camera frame;
     * ``/camera/annotations``: ``foxglove.ImageAnnotations`` on each frame: the alarm
       expert's confidence as text, and a red outline of the image when it alarms;
+    * ``/camera/masks``: ``foxglove.ImageAnnotations`` outlining each segmentation class
+      of the frame (the hazard or object masks), when the episodes have segmentation;
     * ``/ivadjax/expert/<name>``: JSON ``{"score", "eps", "pred", "conf"}`` per frame,
       for every entry of ``outputs`` (``"fused"`` for the fused result);
     * ``/ivadjax/alarms``: ``foxglove.Log`` (level WARNING) at each alarm (a frame whose
@@ -217,6 +220,9 @@ def write_mcap(path, episodes, outputs=None, *, joint_features: Optional[Sequenc
         ch_over = C.ImageAnnotationsChannel(TOPICS["overlay"], context=ctx) \
             if frames is not None and outs else None
         ch_log = C.LogChannel(TOPICS["alarms"], context=ctx) if outs else None
+        seg = None if frames is None or ep.segmentation is None else np.asarray(ep.segmentation)
+        ch_mask = C.ImageAnnotationsChannel(TOPICS["masks"], context=ctx) \
+            if seg is not None else None
         writer.write_metadata("ivadjax", {
             "feature_names": json.dumps(list(names)), "skill_names": json.dumps(
                 list(ep.skill_names)), "anomaly_names": json.dumps(list(ep.anomaly_names)),
@@ -267,6 +273,9 @@ def write_mcap(path, episodes, outputs=None, *, joint_features: Optional[Sequenc
                     if ch_over is not None:
                         ch_over.log(_overlay(M, outs[alarm_from[0]], b, k, img.shape, ns),
                                     log_time=ns)
+                    if ch_mask is not None:
+                        ch_mask.log(_mask_outlines(M, seg[b, i], ep.segmentation_names, ns),
+                                    log_time=ns)
             ch_mark.log({"event": "end", "episode": b, "anomaly": kind},
                         log_time=base + (T - 1) * dt_ns)
     finally:
@@ -290,6 +299,36 @@ def _overlay(M, out, b, k, shape, ns):
         points.append(M.PointsAnnotation(timestamp=_ts(ns), type=M.PointsAnnotationType.LineLoop,
                                          points=[M.Point2(x=x, y=y) for x, y in corners],
                                          outline_color=red, thickness=2.0))
+    return M.ImageAnnotations(texts=texts, points=points)
+
+
+def _mask_outlines(M, seg, names, ns):
+    """``foxglove.ImageAnnotations`` outlining each segmentation class of one frame
+    (class 0, the background, left out), labelled by its name."""
+    import cv2
+
+    palette = ((1.0, 0.6, 0.0), (0.0, 0.7, 1.0), (0.9, 0.2, 0.9), (1.0, 1.0, 0.2),
+               (0.2, 1.0, 0.4), (1.0, 0.3, 0.3))
+    points, texts = [], []
+    for c in np.unique(seg):
+        if c == 0:
+            continue
+        r, g, b_ = palette[(int(c) - 1) % len(palette)]
+        color = M.Color(r=r, g=g, b=b_, a=1.0)
+        contours, _ = cv2.findContours((seg == c).astype(np.uint8), cv2.RETR_EXTERNAL,
+                                       cv2.CHAIN_APPROX_SIMPLE)
+        for cnt in contours:
+            pts = cnt[:, 0, :].astype(float)
+            if len(pts) < 2:
+                continue
+            points.append(M.PointsAnnotation(
+                timestamp=_ts(ns), type=M.PointsAnnotationType.LineLoop,
+                points=[M.Point2(x=float(x), y=float(y)) for x, y in pts],
+                outline_color=color, thickness=1.0))
+        y, x = np.argwhere(seg == c)[0]
+        name = names[int(c)] if int(c) < len(names) else str(int(c))
+        texts.append(M.TextAnnotation(timestamp=_ts(ns), position=M.Point2(x=float(x), y=float(y)),
+                                      text=name, font_size=8.0, text_color=color))
     return M.ImageAnnotations(texts=texts, points=points)
 
 
