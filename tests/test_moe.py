@@ -55,7 +55,7 @@ def test_hold_frames_is_causal():
     ab = moe.abstain_before_first_frame(out, np.array([2, 5, 8]), 10)
     np.testing.assert_array_equal(np.asarray(ab.conf)[0, :2], 0.0)
     np.testing.assert_array_equal(np.asarray(ab.pred)[0, :2], False)
-    np.testing.assert_array_equal(np.asarray(ab.conf)[0, 2:], 0.9)
+    np.testing.assert_allclose(np.asarray(ab.conf)[0, 2:], 0.9, rtol=1e-6)
 
 
 def synthetic(seed, b=48, t=60):
