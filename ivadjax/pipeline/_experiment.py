@@ -397,10 +397,7 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
         metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
     metrics["profile_seconds"] = dict(clock.seconds)
-    table = R.table_markdown({task: {m: metrics[m] for m in fused["preds"]}})
-    _runs.write_json(os.path.join(tmp, "metrics.json"), metrics)
-    with open(os.path.join(tmp, "table.md"), "w") as f:
-        f.write(table)
+    table = _runs.write_results(tmp, task, metrics, fused["preds"])
     _runs.finish_run_dir(tmp, out_dir)
     log(table)
     log("seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in clock.seconds.items()))

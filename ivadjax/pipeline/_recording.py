@@ -506,10 +506,7 @@ def run_recording_experiment(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     metrics["profile_seconds"] = dict(seconds)
-    table = R.table_markdown({task: {m: metrics[m] for m in fused["preds"]}})
-    _runs.write_json(os.path.join(tmp, "metrics.json"), metrics)
-    with open(os.path.join(tmp, "table.md"), "w") as f:
-        f.write(table)
+    table = _runs.write_results(tmp, task, metrics, fused["preds"])
     _runs.finish_run_dir(tmp, out_dir)
     log(table)
     return metrics

@@ -32,7 +32,7 @@ import numpy as np
 from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
 
 __all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "prepare_run_dir",
-           "finish_run_dir", "save_expert_outputs", "load_expert_outputs"]
+           "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
 
 RUN_FORMAT = 1
 
@@ -104,6 +104,18 @@ def finish_run_dir(tmp: str, out_dir: str) -> str:
     else:
         os.rename(tmp, out_dir)
     return out_dir
+
+
+def write_results(run_dir: str, task: str, metrics: Mapping[str, Any],
+                  methods) -> str:
+    """Writes ``metrics.json`` and ``table.md`` (the given methods' rows) into a run
+    folder; returns the table."""
+    from ivadjax.pipeline._report import table_markdown
+
+    table = table_markdown({task: {m: metrics[m] for m in methods}})
+    write_json(os.path.join(run_dir, "metrics.json"), metrics)
+    atomic_write_bytes(os.path.join(run_dir, "table.md"), table.encode())
+    return table
 
 
 def save_run(run_dir: str, *, task: str, experts: Mapping[str, Any], gate, context,
