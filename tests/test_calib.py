@@ -10,6 +10,7 @@ import scipy.optimize
 import scipy.stats
 
 from ivadjax import calib, gmm
+from _synthetic import MODS, gmr_normal, two_skill_episodes  # noqa: E402
 
 # ----------------------------------------------------------------------------- conformal
 
@@ -100,20 +101,12 @@ def test_false_alarm_guarantee_on_known_distribution(a):
 
 # ----------------------------------------------------------------------------- GMR
 
-MODS = {"force": [0, 1, 2], "distance": [3]}
 N = 600  # rows of every GMR and slope test array, so each jitted function compiles once
-_W = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, -1.0]])
-
-
-def _normal(rng, n):
-    x_in = rng.normal(size=(n, 2))
-    x_out = np.concatenate([x_in @ _W, x_in[:, :1] ** 2], 1) + 0.1 * rng.normal(size=(n, 4))
-    return x_in.astype(np.float32), x_out.astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def detector():
-    x_in, x_out = _normal(np.random.default_rng(0), 300)
+    x_in, x_out = gmr_normal(np.random.default_rng(0), 300)
     return gmm.fit_gmr_detector(x_in, x_out, modalities=MODS, num_components=2,
                                 key=jax.random.key(0), alpha=2.0)
 
@@ -125,8 +118,8 @@ def test_calibrated_gmr_thresholds_keep_false_alarm_rate(detector):
     a, trials = 0.1, 20
     rates, per_comp = [], []
     for _ in range(trials):  # every array has N = 600 rows: one compilation
-        cal = calib.calibrate_gmr(detector, *_normal(rng, N), a, table_rates=())
-        x_in, x_out = _normal(rng, N)
+        cal = calib.calibrate_gmr(detector, *gmr_normal(rng, N), a, table_rates=())
+        x_in, x_out = gmr_normal(rng, N)
         pred = np.asarray(gmm.gmr_detect(cal.detector, x_in, x_out).pred)
         _, comp = calib.gmr_calibration_scores(cal.detector, x_in, x_out)
         rates.append(pred.mean())
@@ -141,7 +134,7 @@ def test_calibrated_gmr_thresholds_keep_false_alarm_rate(detector):
 def test_calibration_rescales_fitted_thresholds_per_component(detector):
     """d_max' = t_k d_max with t_k the conformal quantile of the fitted detector's fused eps
     over the calibration frames of component k (checked against numpy)."""
-    x_in, x_out = _normal(np.random.default_rng(2), N)
+    x_in, x_out = gmr_normal(np.random.default_rng(2), N)
     cal = calib.calibrate_gmr(detector, x_in, x_out, 0.05)
     eps = np.asarray(gmm.gmr_detect(detector, x_in, x_out).eps, np.float64)
     cond = gmm.condition(detector.gmm, x_in, [0, 1], [2, 3, 4, 5])
@@ -165,17 +158,17 @@ def test_episode_level_calibration(detector):
     ids = np.repeat(np.arange(N // t_len), t_len)
     rates = []
     for _ in range(trials):
-        cal = calib.calibrate_gmr(detector, *_normal(rng, N), a, level="episode",
+        cal = calib.calibrate_gmr(detector, *gmr_normal(rng, N), a, level="episode",
                                   episode_ids=ids, table_rates=())
-        pred = np.asarray(gmm.gmr_detect(cal.detector, *_normal(rng, N)).pred)
+        pred = np.asarray(gmm.gmr_detect(cal.detector, *gmr_normal(rng, N)).pred)
         rates.append(pred.reshape(-1, t_len).any(1).mean())
     se = np.std(rates) / np.sqrt(trials)
     assert np.mean(rates) <= a + 3 * se
     assert np.mean(rates) >= a - 1 / 61 - 3 * se
     with pytest.raises(ValueError, match="episode_ids"):
-        calib.calibrate_gmr(detector, *_normal(rng, 40), a, level="episode")
+        calib.calibrate_gmr(detector, *gmr_normal(rng, 40), a, level="episode")
     with pytest.raises(ValueError, match="needs at least 99"):
-        calib.calibrate_gmr(detector, *_normal(rng, N), 0.01, level="episode",
+        calib.calibrate_gmr(detector, *gmr_normal(rng, N), 0.01, level="episode",
                             episode_ids=ids)
 
 
@@ -247,7 +240,7 @@ def test_calibrate_confidence_lowers_ece(detector):
     """Anomalous frames (output offsets) and normal frames: an overconfident slope (50) has a
     large ECE; the NLL-fitted slope lowers it and leaves the decisions unchanged."""
     rng = np.random.default_rng(8)
-    x_in, x_out = _normal(rng, N)
+    x_in, x_out = gmr_normal(rng, N)
     y = rng.random(N) < 0.3
     x_out[y, 3] += rng.normal(0.0, 0.25, y.sum()).astype(np.float32)
     over = detector.replace(alpha=detector.alpha * 0 + 50.0)
@@ -277,15 +270,7 @@ def test_reliability_plot(tmp_path):
 # ----------------------------------------------------------------------------- per skill
 
 
-def _skill_episodes(rng, b, t=40):
-    from ivadjax._types import Episodes
-    pose = np.tile(np.linspace(0, 1, t), (b, 1)) + rng.normal(size=(b, t)) * 0.05
-    skill = np.tile((np.arange(t) >= t // 2).astype(np.int32), (b, 1))
-    force = np.where(skill == 0, 2.0 * pose, 10.0 - 5.0 * pose) + rng.normal(size=(b, t)) * 0.05
-    return Episodes(features=np.stack([pose, force], -1).astype(np.float32),
-                    phase=np.zeros((b, t), np.float32), skill=skill,
-                    label=np.zeros((b, t), bool), anomaly=np.zeros(b, np.int32),
-                    feature_names=("pose", "force"), skill_names=("a", "b"), dt=0.1)
+_skill_episodes = two_skill_episodes
 
 
 def test_calibrate_skill_gmr_keeps_false_alarm_rate():

@@ -14,28 +14,22 @@ import pytest
 import ivadjax.deploy as deploy
 from ivadjax import calib, export, gmm
 
-MODS = {"force": [0, 1, 2], "distance": [3]}
+from _synthetic import MODS, gmr_normal, two_skill_episodes  # noqa: E402
+
 N = 500
-_W = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, -1.0]])
 FILES = [("ros2", "d.yaml"), ("json", "d.json"), ("npz", "d.npz")]
-
-
-def _normal(rng, n):
-    x_in = rng.normal(size=(n, 2))
-    x_out = np.concatenate([x_in @ _W, x_in[:, :1] ** 2], 1) + 0.1 * rng.normal(size=(n, 4))
-    return x_in.astype(np.float32), x_out.astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     rng = np.random.default_rng(0)
-    det = gmm.fit_gmr_detector(*_normal(rng, N), modalities=MODS, num_components=3,
+    det = gmm.fit_gmr_detector(*gmr_normal(rng, N), modalities=MODS, num_components=3,
                                key=jax.random.key(0), alpha=2.0)
-    cal = calib.calibrate_gmr(det, *_normal(rng, N), 0.05)
+    cal = calib.calibrate_gmr(det, *gmr_normal(rng, N), 0.05)
     folder = tmp_path_factory.mktemp("exports")
     paths = {fmt: export.export_detector(cal.detector, folder / name, calibration=cal)
              for fmt, name in FILES}
-    x_in, x_out = _normal(rng, N)
+    x_in, x_out = gmr_normal(rng, N)
     x_out += rng.normal(0, 0.15, x_out.shape).astype(np.float32)  # a mix of alarms
     return cal, paths, x_in, x_out
 
@@ -248,16 +242,8 @@ def test_onnx_edited_graph_is_refused(setup, onnx_path, tmp_path):
 
 
 def test_skill_gmr_round_trip(tmp_path):
-    from ivadjax._types import Episodes
-
-    def episodes(rng, b, t=40):
-        pose = np.tile(np.linspace(0, 1, t), (b, 1)) + rng.normal(size=(b, t)) * 0.05
-        skill = np.tile((np.arange(t) >= t // 2).astype(np.int32), (b, 1))
-        force = np.where(skill == 0, 2.0 * pose, 10.0 - 5.0 * pose) + rng.normal(size=(b, t)) * 0.1
-        return Episodes(features=np.stack([pose, force], -1).astype(np.float32),
-                        phase=np.zeros((b, t), np.float32), skill=skill,
-                        label=np.zeros((b, t), bool), anomaly=np.zeros(b, np.int32),
-                        feature_names=("pose", "force"), skill_names=("a", "b"), dt=0.1)
+    def episodes(rng, b):
+        return two_skill_episodes(rng, b, force_noise=0.1)
 
     rng = np.random.default_rng(3)
     model = gmm.fit_skill_gmr(episodes(rng, 10), inputs=["pose"], modalities={"force": ["force"]},

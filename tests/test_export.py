@@ -10,25 +10,18 @@ import yaml
 
 from ivadjax import calib, export, gmm
 from ivadjax.deploy._format import FORMAT_VERSION, read_any
+from _synthetic import MODS, gmr_normal  # noqa: E402
 
-MODS = {"force": [0, 1, 2], "distance": [3]}
 IN_NAMES, OUT_NAMES = ["ee_x", "ee_y"], ["force_x", "force_y", "force_z", "dist_contact"]
 N = 500
-_W = np.array([[1.0, 0.5, 0.0], [0.0, 1.0, -1.0]])
-
-
-def _normal(rng, n):
-    x_in = rng.normal(size=(n, 2))
-    x_out = np.concatenate([x_in @ _W, x_in[:, :1] ** 2], 1) + 0.1 * rng.normal(size=(n, 4))
-    return x_in.astype(np.float32), x_out.astype(np.float32)
 
 
 @pytest.fixture(scope="module")
 def cal():
     rng = np.random.default_rng(0)
-    det = gmm.fit_gmr_detector(*_normal(rng, N), modalities=MODS, num_components=3,
+    det = gmm.fit_gmr_detector(*gmr_normal(rng, N), modalities=MODS, num_components=3,
                                key=jax.random.key(0), alpha=2.0)
-    return calib.calibrate_gmr(det, *_normal(rng, N), 0.05)
+    return calib.calibrate_gmr(det, *gmr_normal(rng, N), 0.05)
 
 
 def _export(cal, path, fmt, **kw):
@@ -89,7 +82,7 @@ def test_refuses_to_overwrite_and_writes_atomically(cal, tmp_path, fmt, name):
     with pytest.raises(FileExistsError, match="overwrite=True"):
         _export(cal, path, fmt)
     assert path.read_bytes() == before
-    cal2 = calib.calibrate_gmr(cal.detector, *_normal(np.random.default_rng(5), N), 0.1)
+    cal2 = calib.calibrate_gmr(cal.detector, *gmr_normal(np.random.default_rng(5), N), 0.1)
     export.export_detector(cal2.detector, path, format=fmt, calibration=cal2, overwrite=True)
     assert read_any(path)["parameters"]["false_alarm_rate"] == 0.1
     assert sorted(os.listdir(tmp_path)) == [name]  # no temporary file left behind
@@ -117,7 +110,7 @@ def test_scoring_graph_matches_gmr_detect(cal):
     """The function that becomes the ONNX graph (thresholds and alpha as inputs), run by jax."""
     det = cal.detector
     rng = np.random.default_rng(3)
-    x_in, x_out = _normal(rng, N)
+    x_in, x_out = gmr_normal(rng, N)
     x_out += rng.normal(0, 0.2, x_out.shape).astype(np.float32)  # some anomalies
     f = jax.jit(export.scoring_function(det))
     ref = gmm.gmr_detect(det, x_in, x_out)
