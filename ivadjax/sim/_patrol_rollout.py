@@ -39,7 +39,7 @@ from ivadjax._checks import check_choice, check_key, check_positive_int, check_r
 from ivadjax._types import Episodes
 from ivadjax.sim import _patrol as P
 from ivadjax.sim._model import model_path
-from ivadjax.sim._spec import Task
+from ivadjax.sim._spec import Task, episode_names
 
 __all__ = ["patrol_rollout", "patrol_task", "route_poses", "frame_labels", "render_patrol",
            "MIN_VISIBLE_FRACTION"]
@@ -438,10 +438,5 @@ def patrol_rollout(
         # Images stay in host memory (numpy), as in ivadjax.sim.rollout.
         frames=frames,
         segmentation=seg if segmentation else None,
-        feature_names=tuple(spec.feature_names),
-        skill_names=tuple(spec.skill_names),
-        anomaly_names=tuple(spec.anomaly_names),
-        anomaly_taxonomy=tuple(spec.anomaly_taxonomy),
-        segmentation_names=tuple(spec.segmentation_classes) if segmentation else (),
-        dt=float(task.control_dt),
+        **episode_names(task, segmentation=segmentation),
     )

@@ -30,7 +30,7 @@ from ivadjax._types import Episodes
 from ivadjax.sim import _labels, _timing
 from ivadjax.sim._dmp import fit_dmp
 from ivadjax.sim._model import Signals
-from ivadjax.sim._spec import Task
+from ivadjax.sim._spec import Task, episode_names
 
 __all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill"]
 
@@ -355,10 +355,5 @@ def rollout(
     return Episodes(
         **arrays,
         **images,
-        feature_names=tuple(spec.feature_names),
-        skill_names=tuple(spec.skill_names),
-        anomaly_names=tuple(spec.anomaly_names),
-        anomaly_taxonomy=tuple(spec.anomaly_taxonomy),
-        segmentation_names=tuple(spec.segmentation_classes) if segmentation else (),
-        dt=float(task.control_dt),
+        **episode_names(task, segmentation=segmentation),
     )

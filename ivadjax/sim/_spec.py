@@ -19,7 +19,7 @@ import dataclasses
 import types
 from typing import Callable, NamedTuple
 
-__all__ = ["TAXONOMY", "TaskSpec", "Task"]
+__all__ = ["TAXONOMY", "TaskSpec", "Task", "episode_names"]
 
 #: Classes of the anomaly taxonomy of the robotics anomaly-detection survey (seed 000, 2.1).
 TAXONOMY = ("structural", "logical", "semantic", "temporal_kinematic")
@@ -204,3 +204,14 @@ class Task:
     @property
     def physics_dt(self) -> float:
         return self.control_dt / self.substeps
+
+
+def episode_names(task: "Task", *, segmentation: bool) -> dict:
+    """The static fields of a task's ``Episodes``: feature, skill, anomaly, taxonomy and
+    (with ``segmentation``) segmentation class names, and ``dt``."""
+    spec = task.spec
+    return dict(feature_names=tuple(spec.feature_names), skill_names=tuple(spec.skill_names),
+                anomaly_names=tuple(spec.anomaly_names),
+                anomaly_taxonomy=tuple(spec.anomaly_taxonomy),
+                segmentation_names=tuple(spec.segmentation_classes) if segmentation else (),
+                dt=float(task.control_dt))
