@@ -168,7 +168,15 @@ def _restore(manager, state, epochs, sweep_shape):
     blank = np.full(sweep_shape + (epochs,), np.nan, np.float32)
     target = {"state": state, "train_loss": blank, "val_loss": blank}
     item = manager.restore(step, args=ocp.args.StandardRestore(target))
-    return item["state"], (np.asarray(item["train_loss"]), np.asarray(item["val_loss"]))
+
+    def fitted(h):  # a run resumed with more (or fewer) epochs than it was started with
+        h = np.asarray(h)
+        out = blank.copy()
+        n = min(h.shape[-1], epochs)
+        out[..., :n] = h[..., :n]
+        return out
+
+    return item["state"], (fitted(item["train_loss"]), fitted(item["val_loss"]))
 
 
 def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,

@@ -154,6 +154,34 @@ def test_onset_weights_emphasise_the_first_anomalous_frames():
     np.testing.assert_array_equal(w[0], [1, 1, 1, 1, 5, 5, 5, 1, 1, 1, 1, 1])
     np.testing.assert_array_equal(w[1], [5, 5, 5] + [1] * 9)
     np.testing.assert_array_equal(w[2], np.ones(12))  # a normal episode
+    w = np.asarray(moe.onset_weights(label, 3, 5.0, pre_onset_weight=0.25))
+    np.testing.assert_array_equal(w[0], [.25] * 4 + [5, 5, 5] + [1] * 5)
+    np.testing.assert_array_equal(w[1], [5, 5, 5] + [1] * 9)  # no frame before the onset
+    np.testing.assert_array_equal(w[2], np.ones(12))  # a normal episode has no onset
+
+
+def test_gate_loss_weighs_frames_by_onset_weights():
+    """The training loss is the BCE weighted by ``onset_weights`` (hand-checked above),
+    for the onset and the pre-onset weights alike."""
+    from ivadjax.moe import _gate as G
+
+    eps, label, phase, skill = _EPS_IN
+    assert np.asarray(G._pre_onset_mask(label)).any()  # frames the pre-onset weight applies to
+    su = G._setup(eps, label, phase, skill, None, None, None, expert_names=["a", "b"],
+                  num_skills=1, epochs=1, batch_size=4, val_fraction=0.25, patience=1,
+                  hidden=4, kernel=2, layers=1, early_frames=3)
+    params = G._init_params(jax.random.key(0), su.net, 2, 1, 2, 1, 2.0)
+    idx = jnp.arange(eps.shape[0])
+    prob, _, _ = G._forward(params, su.net, jnp.asarray(eps), su.data[1], su.data[2], su.data[3],
+                            1, su.alpha_index)
+    p = np.clip(np.asarray(prob, np.float64), 1e-6, 1 - 1e-6)
+    y = np.asarray(label, np.float64)
+    bce = -(2.0 * y * np.log(p) + (1 - y) * np.log1p(-p))
+    for ew, pw in ((1.0, 1.0), (4.0, 0.0), (2.0, 0.5)):
+        w = np.asarray(moe.onset_weights(label, 3, ew, pre_onset_weight=pw), np.float64)
+        hyper = {"early_weight": ew, "pos_weight": 2.0, "pre_onset_weight": pw}
+        got = float(G._gate_loss(params, su.data, idx, su.static, hyper))
+        np.testing.assert_allclose(got, np.sum(bce * w) / np.sum(w), rtol=2e-5)
 
 
 # ----------------------------------------------------------------------------- argument checks
@@ -170,6 +198,38 @@ def _tiny_episodes(frames=True, skill=0):
         frames=rng.integers(0, 256, (b, tf, 8, 8, 3), dtype=np.uint8) if frames else None,
         frame_index=np.array([0, 2, 4], np.int32) if frames else None,
         feature_names=("x", "y"), skill_names=("s",))
+
+
+def test_stage_expert_trains_on_the_shared_trainer_and_resumes(tmp_path):
+    """The stage classifier learns a stage that the frame's colour gives away, keeps
+    the best validation epoch, and a run resumed from its checkpoint ends where an
+    uninterrupted one does."""
+    from ivadjax._types import Episodes
+
+    b, t, tf = 8, 12, 6
+    fidx = np.arange(0, t, 2, dtype=np.int32)
+    phase = np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1))
+    label = np.zeros((b, t), bool)
+    label[::2, 8:] = True  # every other episode fails late
+    target = moe.stage_targets(phase, label)[:, fidx]  # [b, tf]
+    colours = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
+    frames = np.broadcast_to(colours[target][:, :, None, None, :], (b, tf, 16, 16, 3)).copy()
+    ep = Episodes(features=np.zeros((b, t, 2), np.float32), phase=phase,
+                  skill=np.zeros((b, t), np.int32), label=label, anomaly=np.zeros(b, np.int32),
+                  frames=frames, frame_index=fidx, feature_names=("x", "y"), skill_names=("s",))
+    kw = dict(key=jax.random.key(1), image_size=16, epochs=6, batch_size=8, learning_rate=1e-2,
+              patience=6)
+    expert = moe.fit_stage_expert(ep, **kw)
+    from ivadjax.moe._stage_expert import _stage_probs
+    x = moe.stage_preprocess(frames.reshape(-1, 16, 16, 3), 16)
+    probs = np.asarray(_stage_probs(expert.model, x, np.zeros(len(x), np.int32)))
+    assert np.mean(probs.argmax(-1) == target.reshape(-1)) >= 0.9
+    # interrupted after 3 epochs, then resumed to 6: the same parameters
+    ck = str(tmp_path / "ck")
+    moe.fit_stage_expert(ep, **{**kw, "epochs": 3}, checkpoint_dir=ck)
+    resumed = moe.fit_stage_expert(ep, **kw, checkpoint_dir=ck)
+    for a, c in zip(jax.tree.leaves(expert.model.params), jax.tree.leaves(resumed.model.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-6)
 
 
 class _StubBackbone:

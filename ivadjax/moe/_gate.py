@@ -182,14 +182,25 @@ def _check_alpha_index(alpha_index, e):
     return idx
 
 
-def onset_weights(label, early_frames: int, early_weight) -> jax.Array:
-    """Frame weights ``[B, T]``: ``early_weight`` on the first ``early_frames`` anomalous
-    frames of each episode (from its first ground-truth frame), 1 elsewhere.
+def onset_weights(label, early_frames: int, early_weight, pre_onset_weight=1.0) -> jax.Array:
+    """Frame weights ``[B, T]`` of the gate's loss.
+
+    ``early_weight`` on the first ``early_frames`` anomalous frames of each episode
+    (from its first ground-truth frame), ``pre_onset_weight`` on the frames before
+    the onset of an episode that has one, 1 elsewhere (every frame of a normal
+    episode, and the anomaly after its first ``early_frames`` frames).
 
     Weighting the frames right after the onset makes a late alarm cost more than the
     same number of missed frames later on, which pushes the gate to detect early.
     """
-    return jnp.where(_onset_mask(label, early_frames), early_weight, 1.0).astype(jnp.float32)
+    label = jnp.asarray(label, bool)
+    return _frame_weights(_onset_mask(label, early_frames), _pre_onset_mask(label),
+                          early_weight, pre_onset_weight)
+
+
+def _frame_weights(early, pre, early_weight, pre_onset_weight):
+    return jnp.where(early, early_weight,
+                     jnp.where(pre, pre_onset_weight, 1.0)).astype(jnp.float32)
 
 
 def _onset_mask(label, early_frames: int):
@@ -199,14 +210,23 @@ def _onset_mask(label, early_frames: int):
     return (t >= onset) & (t < onset + early_frames)
 
 
+def _pre_onset_mask(label):
+    """``[B, T]``: the frames before the onset of an episode that has an anomaly."""
+    label = jnp.asarray(label, bool)
+    t = jnp.arange(label.shape[1])[None]
+    onset = jnp.where(label.any(axis=1), jnp.argmax(label, axis=1), 0)[:, None]
+    return t < onset
+
+
 def _gate_loss(params, data, idx, static, hyper):
     """Weighted frame-wise BCE of the fused probability over episodes ``idx``."""
-    eps, group, phase, skill, label, early = data
+    eps, group, phase, skill, label, early, pre = data
     e, hidden, kernel, layers, num_skills, alpha_index = static
     net = CausalGateNet(num_experts=e, hidden=hidden, kernel=kernel, layers=layers)
     prob, _, _ = _forward(params, net, eps[idx], group[idx], phase[idx], skill[idx], num_skills,
                           alpha_index)
-    weight = jnp.where(early[idx], hyper["early_weight"], 1.0)
+    weight = _frame_weights(early[idx], pre[idx], hyper["early_weight"],
+                            hyper["pre_onset_weight"])
     return _bce(prob, label[idx], weight, hyper["pos_weight"])
 
 
@@ -268,18 +288,21 @@ def _setup(eps, label, phase, skill, groups, num_groups, alpha_index, *, expert_
                          patience=check_positive_int("patience", patience))
     net = CausalGateNet(num_experts=e, hidden=hidden, kernel=kernel, layers=layers)
     static = (e, hidden, kernel, layers, num_skills, alpha_index)
-    data = (eps, groups, phase, skill, label.astype(bool), _onset_mask(label, early_frames))
+    data = (eps, groups, phase, skill, label.astype(bool), _onset_mask(label, early_frames),
+            _pre_onset_mask(label))
     return _Setup(names, num_skills, num_groups, alpha_index, net, static, data, train_idx,
                   val_idx, config)
 
 
-def _point(su: _Setup, key, learning_rate, weight_decay, init_alpha, early_weight, pos_weight):
+def _point(su: _Setup, key, learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
+           pre_onset_weight):
     """Trainer state and epoch key of one training run (vmappable over its values)."""
     k_init, k_epochs = jax.random.split(key)
     params = _init_params(k_init, su.net, len(su.names), max(su.num_groups),
                           len(set(su.alpha_index)), su.num_skills, init_alpha)
     hyper = {"early_weight": jnp.asarray(early_weight, jnp.float32),
-             "pos_weight": jnp.asarray(pos_weight, jnp.float32)}
+             "pos_weight": jnp.asarray(pos_weight, jnp.float32),
+             "pre_onset_weight": jnp.asarray(pre_onset_weight, jnp.float32)}
     return init_state(params, learning_rate, weight_decay, _decay_mask, hyper), k_epochs
 
 
@@ -303,7 +326,8 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
                learning_rate: float = 1e-2, val_fraction: float = 0.2, patience: int = 20,
                hidden: int = 16, kernel: int = 4, layers: int = 2, init_alpha: float = 2.0,
                pos_weight: float = 1.0, early_frames: int = 10, early_weight: float = 3.0,
-               weight_decay: float = 1e-4, checkpoint_dir: str = None, progress: str = None):
+               pre_onset_weight: float = 1.0, weight_decay: float = 1e-4,
+               checkpoint_dir: str = None, progress: str = None):
     """Trains the gate and the experts' calibration on labelled episodes.
 
     Args:
@@ -328,6 +352,12 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
         pos_weight: weight of anomalous frames in the loss.
         early_frames, early_weight: the first ``early_frames`` anomalous frames of each
             episode weigh ``early_weight`` in the loss (see ``onset_weights``); 1 = off.
+        pre_onset_weight: weight of the normal-labelled frames before the onset of an
+            episode that turns anomalous (1 = as any normal frame). Below 1 the gate
+            is not taught to stay silent where an expert already sees the cause of a
+            coming failure (a box that is out of place before the grasp misses it);
+            an alarm that starts there and lasts into the anomaly is an early
+            detection, one that ends before it an early false alarm.
         checkpoint_dir: write resumable checkpoints there (and resume from them).
         progress: label of a progress bar over epochs.
 
@@ -340,7 +370,8 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
                 expert_names=expert_names, num_skills=num_skills, epochs=epochs,
                 batch_size=batch_size, val_fraction=val_fraction, patience=patience,
                 hidden=hidden, kernel=kernel, layers=layers, early_frames=early_frames)
-    vals = _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight)
+    vals = _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
+                         pre_onset_weight)
     state, k_epochs = _point(su, key, *vals)
     state, hist = fit(_gate_loss, state, su.data, key=k_epochs, train_idx=su.train_idx,
                       val_idx=su.val_idx, config=su.config, static=su.static,
@@ -348,16 +379,19 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
     return _gate_of(su, state.best_params), _history(state, hist)
 
 
-def _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight):
+def _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
+                  pre_onset_weight):
     return (check_range("learning_rate", learning_rate, low=0.0, low_open=True),
             check_range("weight_decay", weight_decay, low=0.0),
             check_range("init_alpha", init_alpha, low=0.0, low_open=True),
             check_range("early_weight", early_weight, low=0.0, low_open=True),
-            check_range("pos_weight", pos_weight, low=0.0, low_open=True))
+            check_range("pos_weight", pos_weight, low=0.0, low_open=True),
+            check_range("pre_onset_weight", pre_onset_weight, low=0.0))
 
 
 #: ``train_gate`` arguments that ``train_gate_sweep`` takes one value per point of.
-SWEEPABLE = ("key", "learning_rate", "weight_decay", "init_alpha", "early_weight", "pos_weight")
+SWEEPABLE = ("key", "learning_rate", "weight_decay", "init_alpha", "early_weight", "pos_weight",
+             "pre_onset_weight")
 
 
 def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwargs):
@@ -406,7 +440,8 @@ def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwar
             raise ValueError(f"points[{i}] needs a key (or pass key=...)")
         keys.append(check_key(f"points[{i}].key", k))
         vals.append(_point_values(get("learning_rate"), get("weight_decay"), get("init_alpha"),
-                                  get("early_weight"), get("pos_weight")))
+                                  get("early_weight"), get("pos_weight"),
+                                  get("pre_onset_weight")))
     cols = [jnp.asarray(c, jnp.float32) for c in zip(*vals)]
     states, k_epochs = jax.vmap(lambda k, *v: _point(su, k, *v))(jnp.stack(keys), *cols)
     states, hist = fit(_gate_loss, states, su.data, key=k_epochs, train_idx=su.train_idx,

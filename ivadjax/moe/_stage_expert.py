@@ -8,8 +8,6 @@ frame (``hold_frames``).
 
 from __future__ import annotations
 
-import functools
-
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -86,20 +84,15 @@ def _stage_inputs(episodes: Episodes, image_size: int, num_skills: int, name: st
     return x, skill, phase, np.asarray(episodes.label)[:, fidx], (b, tf)
 
 
-@functools.partial(jax.jit, static_argnames=("hyper",))
-def _stage_step(model, opt_state, xb, sb, yb, class_weight, *, hyper):
-    """One AdamW step of class-balanced cross-entropy (compiled once per shape)."""
-    opt = optax.adamw(hyper[0], weight_decay=hyper[1])
-
-    def loss_fn(params):
-        logits = stage_classifier_apply(model.replace(params=params), xb, sb)
-        ce = optax.softmax_cross_entropy_with_integer_labels(logits, yb)
-        w = class_weight[yb]
-        return jnp.sum(w * ce) / jnp.sum(w)
-
-    g = jax.grad(loss_fn)(model.params)
-    upd, opt_state = opt.update(g, opt_state, model.params)
-    return optax.apply_updates(model.params, upd), opt_state
+def _stage_loss(params, data, idx, static, hyper):
+    """Class-balanced cross-entropy of the stage classifier over frames ``idx``."""
+    x, skill, y = data
+    model = StageModel(params=params, num_skills=static[0], widths=static[1],
+                       embed_dim=static[2], hidden=static[3])
+    logits = stage_classifier_apply(model, x[idx], skill[idx])
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits, y[idx])
+    w = hyper["class_weight"][y[idx]]
+    return jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
 
 
 @jax.jit
@@ -108,54 +101,79 @@ def _stage_probs(model, xb, sb):
 
 
 def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: int = 8,
-                     batch_size: int = 128, learning_rate: float = 2e-3) -> StageExpert:
+                     batch_size: int = 128, learning_rate: float = 2e-3,
+                     weight_decay: float = 1e-4, val_fraction: float = 0.2, patience: int = 3,
+                     checkpoint_dir: str = None, progress: str = None) -> StageExpert:
     """Trains the stage classifier on simulated successes and failures.
 
     Targets per frame are ``stage_targets(phase, label)``; the loss is class-balanced
-    cross-entropy, minimised with AdamW over shuffled minibatches of frames.
+    cross-entropy (class weights from the training frames), minimised with AdamW over
+    shuffled minibatches of frames by the shared trainer (``ivadjax/_trainer.py``:
+    one compiled ``lax.scan`` per epoch, early stopping on the frames of held-out
+    episodes, resumable orbax checkpoints).
 
     Args:
         episodes: labelled episodes with uint8 camera frames and named skills.
         key: PRNG key (initialisation and minibatch order).
         image_size: side S of the classifier's input frames.
-        epochs, batch_size: passes over the frames and frames per step (``>= 1``).
-        learning_rate: AdamW step size, ``> 0``.
+        epochs, batch_size: the most passes over the training frames, and frames
+            per step (``>= 1``).
+        learning_rate, weight_decay: AdamW settings (``> 0`` and ``>= 0``).
+        val_fraction: share of the episodes (evenly spaced) whose frames decide the
+            early stopping; the parameters of the best validation epoch are kept.
+        patience: epochs without a better validation loss before stopping.
+        checkpoint_dir: write resumable checkpoints there (and resume from them).
+        progress: label of a progress bar over epochs.
 
     Returns:
         A :class:`StageExpert`.
 
     Raises:
         ValueError: episodes without uint8 camera frames or skill names, skill
-            indices outside ``skill_names``, a bad key, or a setting out of range.
+            indices outside ``skill_names``, a bad key, fewer than two episodes, or
+            a setting out of range.
     """
+    from ivadjax._trainer import TrainConfig, fit, init_state
+
     check_episodes(episodes, frames=True)
     if not episodes.skill_names:
         raise ValueError("episodes.skill_names is empty: the stage classifier needs the skills")
     key = check_key("key", key)
     image_size = check_positive_int("image_size", image_size)
-    epochs = check_positive_int("epochs", epochs)
-    batch_size = check_positive_int("batch_size", batch_size)
+    config = TrainConfig(epochs=check_positive_int("epochs", epochs),
+                         batch_size=check_positive_int("batch_size", batch_size),
+                         patience=check_positive_int("patience", patience))
     learning_rate = check_range("learning_rate", learning_rate, low=0.0, low_open=True)
+    weight_decay = check_range("weight_decay", weight_decay, low=0.0)
+    val_fraction = check_range("val_fraction", val_fraction, low=0.0, high=1.0,
+                               low_open=True, high_open=True)
 
     num_skills = len(episodes.skill_names)
-    x, skill, phase, label, _ = _stage_inputs(episodes, image_size, num_skills, "episodes")
+    x, skill, phase, label, (b, tf) = _stage_inputs(episodes, image_size, num_skills,
+                                                    "episodes")
+    if b < 2:
+        raise ValueError(f"episodes must hold at least 2 episodes (training and early "
+                         f"stopping), got {b}")
     y = stage_targets(phase, label).reshape(-1)
-    counts = np.bincount(y, minlength=3).astype(np.float32)
-    cw = jnp.asarray(np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / 3, 0.0))
+    # held-out episodes evenly spaced over the batch; their frames validate
+    val_ep = np.unique(np.round(np.linspace(0, b - 1, max(1, int(round(b * val_fraction)))))
+                       .astype(np.int64))
+    is_val = np.zeros(b, bool)
+    is_val[val_ep] = True
+    is_val = np.repeat(is_val, tf)
+    train_idx, val_idx = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    counts = np.bincount(y[train_idx], minlength=3).astype(np.float32)
+    cw = np.where(counts > 0, counts.sum() / np.maximum(counts, 1) / 3, 0.0).astype(np.float32)
     k_init, k_shuffle = jax.random.split(key)
     model = stage_classifier_init(k_init, num_skills, image_size=image_size)
-    hyper = (learning_rate, 1e-4)
-    params, o = model.params, optax.adamw(hyper[0], weight_decay=hyper[1]).init(model.params)
-    n = len(y)
-    bs = min(batch_size, n)
-    xj, sj, yj = jnp.asarray(x), jnp.asarray(skill), jnp.asarray(y)
-    for k in jax.random.split(k_shuffle, epochs):
-        perm = np.asarray(jax.random.permutation(k, n))
-        for i in range(0, n - bs + 1, bs):
-            idx = perm[i:i + bs]
-            params, o = _stage_step(model.replace(params=params), o, xj[idx], sj[idx], yj[idx],
-                                    cw, hyper=hyper)
-    return StageExpert(model=model.replace(params=params), image_size=image_size)
+    state = init_state(model.params, learning_rate, weight_decay,
+                       hyper={"class_weight": jnp.asarray(cw)})
+    data = (jnp.asarray(x), jnp.asarray(skill), jnp.asarray(y))
+    static = (model.num_skills, model.widths, model.embed_dim, model.hidden)
+    state, _ = fit(_stage_loss, state, data, key=k_shuffle, train_idx=train_idx,
+                   val_idx=val_idx, config=config, static=static,
+                   checkpoint_dir=checkpoint_dir, progress=progress)
+    return StageExpert(model=model.replace(params=state.best_params), image_size=image_size)
 
 
 def stage_expert_detect(expert: StageExpert, episodes: Episodes) -> ExpertOutput:

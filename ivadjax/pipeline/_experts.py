@@ -202,6 +202,7 @@ def _rescore_visual_knn(model, scores: ExpertScores, episodes) -> ExpertScores:
 
 
 def _fit_stage(splits, *, key, context: Context, **params):
+    params.setdefault("progress", f"{context.task} stage classifier")
     return moe.fit_stage_expert(splits["stage_train"], key=key, **params)
 
 

@@ -90,6 +90,15 @@ def gate_groups(scores: Mapping[str, ExpertScores], names: Sequence[str]):
     return groups, num, tuple(rank[e] for e in experts)
 
 
+def _accepts(fn, name: str) -> bool:
+    import inspect
+
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def fit_fusion(scores: Mapping[str, ExpertScores], episodes, *, key,
                train_gate: Optional[Callable] = None, **gate_params):
     """Trains the learned gate on the experts' outputs over ``episodes``.
@@ -107,6 +116,8 @@ def fit_fusion(scores: Mapping[str, ExpertScores], episodes, *, key,
     from ivadjax import moe
 
     train_gate = train_gate or moe.train_gate
+    if "progress" not in gate_params and _accepts(train_gate, "progress"):
+        gate_params["progress"] = "gate"
     names = gate_inputs(scores)
     groups, num_groups, alpha_index = gate_groups(scores, names)
     return train_gate(gate_features(scores, names), episodes.label, episodes.phase,
