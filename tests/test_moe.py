@@ -404,3 +404,21 @@ def test_gate_training_resumes_after_an_interruption(tmp_path):
     for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert h_full["val_loss"] == h_res["val_loss"]
+
+
+def test_causal_conv_equals_flax_conv_with_the_same_parameters():
+    """The gate's matmul-form causal convolution is nn.Conv with left padding and
+    dilation: same parameter tree, same initial values, same outputs."""
+    import flax.linen as nn
+    from ivadjax.moe._gate_net import _CausalConv
+
+    x = jax.random.normal(jax.random.key(0), (3, 20, 5))
+    for k, d in ((4, 1), (4, 4), (2, 3)):
+        ref = nn.Conv(7, (k,), kernel_dilation=(d,), padding=(((k - 1) * d, 0),))
+        mine = _CausalConv(7, k, d)
+        p_ref, p_mine = ref.init(jax.random.key(1), x), mine.init(jax.random.key(1), x)
+        assert jax.tree.structure(p_ref) == jax.tree.structure(p_mine)
+        for a, b in zip(jax.tree.leaves(p_ref), jax.tree.leaves(p_mine)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(mine.apply(p_ref, x)), np.asarray(ref.apply(p_ref, x)),
+                                   rtol=1e-5, atol=1e-5)

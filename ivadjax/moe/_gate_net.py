@@ -9,8 +9,38 @@ so the same network runs online on a robot.
 from __future__ import annotations
 
 import flax.linen as nn
+import jax.numpy as jnp
 
 __all__ = ["CausalGateNet"]
+
+
+class _CausalConv(nn.Module):
+    """Left-padded dilated temporal convolution as a sum of shifted matrix products.
+
+    ``y[t] = b + sum_j x[t - (k - 1 - j) d] @ W[j]`` with zeros before the first frame:
+    what ``nn.Conv(features, (k,), kernel_dilation=(d,), padding=(((k - 1) d, 0),))``
+    computes, with the same parameters (``kernel [k, F, H]``, ``bias [H]``) and
+    initialisation. Written as k matrix products so that a ``vmap`` over parameters
+    (a sweep of gates) stays a batched matrix product instead of a grouped
+    convolution, which XLA runs slowly on a CPU.
+    """
+
+    features: int
+    kernel: int
+    dilation: int
+
+    @nn.compact
+    def __call__(self, x):  # x [..., T, F] -> [..., T, H]
+        w = self.param("kernel", nn.initializers.lecun_normal(),
+                       (self.kernel, x.shape[-1], self.features))
+        b = self.param("bias", nn.initializers.zeros, (self.features,))
+        t = x.shape[-2]
+        pad = (self.kernel - 1) * self.dilation
+        xp = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(pad, 0), (0, 0)])
+        y = b
+        for j in range(self.kernel):
+            y = y + xp[..., j * self.dilation: j * self.dilation + t, :] @ w[j]
+        return y
 
 
 class CausalGateNet(nn.Module):
@@ -44,8 +74,7 @@ class CausalGateNet(nn.Module):
         h = x
         for i in range(self.layers):
             d = self.kernel ** i
-            h = nn.Conv(self.hidden, (self.kernel,), kernel_dilation=(d,),
-                        padding=(((self.kernel - 1) * d, 0),), name=f"conv{i}")(mask(h))
+            h = _CausalConv(self.hidden, self.kernel, d, name=f"conv{i}")(mask(h))
             h = nn.gelu(h)
         return nn.Dense(self.num_experts, name="logits",
                         kernel_init=nn.initializers.zeros)(h)  # uniform mixture at init

@@ -118,13 +118,17 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
 
 
 def save_tree(path: str, obj) -> None:
-    """Saves a fitted pytree as ``path`` (``.npz`` with its description inside)."""
+    """Saves a fitted pytree as ``path`` (``.npz`` with its description inside).
+
+    Stored uncompressed: the large leaves (memory banks of float features) shrink by
+    a few percent under zlib, at twenty times the writing time.
+    """
     import io
 
     arrays: dict = {}
     desc = encode(obj, arrays)
     buf = io.BytesIO()
-    np.savez_compressed(buf, __desc__=np.asarray(json.dumps(desc)), **arrays)
+    np.savez(buf, __desc__=np.asarray(json.dumps(desc)), **arrays)
     atomic_write_bytes(path, buf.getvalue())
 
 
