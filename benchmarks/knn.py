@@ -1,9 +1,14 @@
-"""Exact cosine k-NN and patch-bank scoring: ivadjax against faiss and a naive JAX search.
+"""Exact cosine k-NN and patch-bank scoring: ivadjax against faiss, numpy, a naive JAX search and PyTorch.
 
 Run from the repository root:
 
-    python benchmarks/knn.py                 # CPU table (faiss column if faiss is installed)
+    python benchmarks/knn.py                 # CPU table: faiss, the bare numpy GEMM, naive jnp
     python benchmarks/knn.py --gpu-sweep     # per-image latency for banks of 10k .. 1M patches
+    python benchmarks/knn.py --torch-sweep   # exact search and two-stage scoring vs PyTorch,
+                                             # banks of 10k .. 10M patches, on the default device
+
+Peers that are not importable (faiss on the GPU image, torch on a CPU machine) are
+skipped with a printed note. ``--json PATH`` writes the rows of the torch sweep.
 
 Every competitor runs in this one process on the same arrays; repeats are
 interleaved (a, b, c, a, b, c, ...) so that load from other processes hits all of
@@ -28,11 +33,17 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from ivadjax import knn as K  # noqa: E402
+from ivadjax.knn._search import l2_normalize as _l2n  # noqa: E402
 
 try:  # faiss is a benchmark peer only; the GPU image does not have it.
     import faiss  # noqa: E402
 except ImportError:  # pragma: no cover
     faiss = None
+
+try:  # PyTorch is a peer on the device machine only.
+    import torch  # noqa: E402
+except ImportError:  # pragma: no cover
+    torch = None
 
 
 def _unit(x):
@@ -93,6 +104,10 @@ def bench_search(m: int, q: int, c: int, k: int, repeats: int):
         index = faiss.IndexFlatIP(c)
         index.add(bank)
         fns["faiss IndexFlatIP"] = lambda: index.search(queries, k)
+    else:
+        print("note: faiss is not installed; the faiss column is skipped")
+    # The floor: the similarity GEMM alone (OpenBLAS through numpy), no top-k at all.
+    fns["numpy q @ bank.T (GEMM only)"] = lambda: queries @ bank.T
     fns["naive jnp (matmul + lax.top_k)"] = lambda: jax.block_until_ready(naive(queries_j, bank_j))
     fns["ivadjax.knn.knn"] = lambda: jax.block_until_ready(K.knn(queries_j, bank_j, k))
 
@@ -108,7 +123,7 @@ def bench_search(m: int, q: int, c: int, k: int, repeats: int):
     err = float(np.abs(np.asarray(sims) - d_ref).max())
 
     times = interleaved(fns, repeats)
-    short = {n: n.split(" ")[0] if n.startswith(("faiss", "naive")) else n for n in times}
+    short = {n: n.split(" ")[0] if n.startswith(("faiss", "naive", "numpy")) else n for n in times}
     times = {short[n]: t for n, t in times.items()}
     cpu = {short[n]: t for n, t in CPU_TIMES.items()}
     CPU_TIMES.clear()
@@ -118,7 +133,14 @@ def bench_search(m: int, q: int, c: int, k: int, repeats: int):
         f"exact cosine k-NN: bank {m:,} x {c}, {q:,} queries, k={k}  "
         f"(ivadjax tile {qc} x {mc}; index agreement with {peer} {agree:.4f}, max |sim diff| {err:.1e})",
         times,
+        ref_names=("faiss", "numpy", "naive"),
     )
+    best = {n: min(t) for n, t in times.items()}
+    if "numpy" in best:
+        r = best["ivadjax.knn.knn"] / best["numpy"]
+        print(f"ivadjax / bare numpy GEMM: {r:.2f}x (target <= 1.3x)"
+              + (f"; ivadjax / faiss: {best['ivadjax.knn.knn'] / best['faiss']:.2f}x (target <= 1)"
+                 if "faiss" in best else ""))
 
 
 def bench_scoring(n_images: int, p: int, c: int, g: int, batch: int, k: int, top_images: int, repeats: int, key):
@@ -192,6 +214,154 @@ def gpu_sweep(c: int, g: int, p: int, k: int, top_images: int, repeats: int, siz
         del bank, keys, two, pc
 
 
+def _torch_device():
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _torch_sync(dev):
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def torch_knn(q, keys, k: int, chunk: int):
+    """PyTorch peer: exact cosine top-k with the bank in chunks and a running top-k merge.
+
+    ``q`` ``[Q, C]`` and ``keys`` ``[M, C]`` unit-norm; one ``[Q, chunk]`` tile at a time, so
+    no size runs out of memory (a dense ``[Q, M]`` would need ``4 Q M`` bytes).
+    """
+    best_v = best_i = None
+    for start in range(0, keys.shape[0], chunk):
+        s = q @ keys[start:start + chunk].T  # [Q, chunk]
+        v, i = torch.topk(s, min(k, s.shape[1]), dim=1)
+        i = i + start
+        if best_v is None:
+            best_v, best_i = v, i
+        else:
+            v = torch.cat([best_v, v], 1)
+            i = torch.cat([best_i, i], 1)
+            best_v, p = torch.topk(v, k, dim=1)
+            best_i = torch.gather(i, 1, p)
+    return best_v, best_i
+
+
+def torch_two_stage(bank_p, bank_g, q, g, k: int, top_images: int, refine: int, grid):
+    """PyTorch peer of the two-stage score of one image (same math as ``ivadjax.knn.score``).
+
+    ``bank_p`` ``[N, P, C]`` and ``bank_g`` ``[N, G]`` unit-norm, ``q`` ``[P, C]``, ``g`` ``[G]``.
+    Returns ``(map [h, w], image score)``.
+    """
+    tnf = torch.nn.functional
+    gs = bank_g @ tnf.normalize(g, dim=0)  # [N]
+    img = torch.topk(gs, top_images).indices  # [T]
+    cand = bank_p[img].reshape(-1, bank_p.shape[-1])  # [T * P, C]
+    s = tnf.normalize(q, dim=1) @ cand.T  # [P, T * P]
+    sims = torch.topk(s, k, dim=1).values
+    m = (1.0 - sims.mean(dim=1)).reshape(1, 1, *grid)
+    if refine > 1:
+        before = refine // 2  # OpenCV's anchor, as ivadjax's box filter
+        after = refine - 1 - before
+        m = tnf.avg_pool2d(tnf.pad(m, (before, after, before, after), mode="reflect"), refine, stride=1)
+    m = m[0, 0]
+    return m, m.max()
+
+
+def _time_calls(fn, sync, repeats: int) -> float:
+    """Best of ``repeats`` synchronised calls, after one warm-up (which compiles)."""
+    sync(fn())
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sync(fn())
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: int, sizes, json_path=None):
+    """Exact search and two-stage scoring per image against PyTorch, banks of ``sizes`` patches.
+
+    Both sides read the same device arrays (shared through DLPack where it works).
+    TF32 is off on both sides: the search is exact in float32.
+    """
+    dev_name = jax.devices()[0].device_kind
+    if torch is None:
+        print("note: torch is not installed; the torch sweep runs ivadjax alone")
+        tdev = None
+    else:
+        tdev = _torch_device()
+        torch.backends.cuda.matmul.allow_tf32 = False
+        print(f"torch {torch.__version__} on "
+              f"{torch.cuda.get_device_name(tdev) if tdev.type == 'cuda' else 'cpu'}")
+    print(f"\nexact cosine k-NN, {queries} queries x C={c}, k={k}; two-stage per image: P={p} patches, "
+          f"top_images={top_images}, refine=3 (jax device: {dev_name})")
+    head = (f"{'bank patches':>12s} {'ivadjax ms':>11s} {'torch ms':>9s} {'ivadjax/torch':>14s} {'agree':>6s}"
+            f" | {'2-stage ivadjax ms':>19s} {'2-stage torch ms':>17s} {'ratio':>6s} {'map diff':>9s}")
+    print(head)
+    print("-" * len(head))
+    rows = []
+
+    def to_torch(a):
+        try:
+            return torch.from_dlpack(a)
+        except Exception:  # no DLPack path between these versions: one copy through the host
+            return torch.from_numpy(np.asarray(a)).to(tdev)
+
+    key = jax.random.key(3)
+    for m in sizes:
+        n = max(top_images, m // p)
+        m = n * p
+        k1, k2, k3, k4 = jax.random.split(jax.random.fold_in(key, m), 4)
+        # Drawn on the device in blocks of images (a 10M-patch bank is 15 GB of float32).
+        bank_p = jax.block_until_ready(jax.jit(lambda kk: jax.lax.map(
+            lambda i: _l2n(jax.random.normal(jax.random.fold_in(kk, i), (p, c), jnp.float32)),
+            jnp.arange(n), batch_size=1024))(k1))  # [N, P, C]
+        bank_g = _l2n(jax.random.normal(k2, (n, c), jnp.float32))
+        keys = bank_p.reshape(m, c)
+        q = _l2n(jax.random.normal(k3, (queries, c), jnp.float32))
+        qi = jax.random.normal(k4, (p, c), jnp.float32)
+        qg = bank_g[0] + 0.1
+        row = {"bank": m, "images": n, "queries": queries}
+        row["ivadjax_knn_s"] = _time_calls(lambda: K.knn(q, keys, k), jax.block_until_ready, repeats)
+        bank = K.Bank(bank_p, bank_g, grid=(int(np.sqrt(p)), int(np.sqrt(p))))
+        scorer = K.make_stream_scorer(bank, k=k, top_images=top_images)
+        row["ivadjax_two_stage_s"] = _time_calls(lambda: scorer(qi, qg), jax.block_until_ready, repeats)
+        line = f"{m:12,d} {row['ivadjax_knn_s'] * 1e3:11.2f}"
+        if tdev is not None:
+            tq, tkeys = to_torch(q), to_torch(keys)
+            tbp, tbg, tqi, tqg = to_torch(bank_p), to_torch(bank_g), to_torch(qi), to_torch(qg)
+            chunk = max(1, min(m, 256 * 2**20 // queries))  # 1 GB tiles, as ivadjax's default
+            sync = lambda _out: _torch_sync(tdev)  # noqa: E731
+            with torch.inference_mode():
+                row["torch_knn_s"] = _time_calls(lambda: torch_knn(tq, tkeys, k, chunk), sync, repeats)
+                _, ti = torch_knn(tq, tkeys, k, chunk)
+                row["torch_two_stage_s"] = _time_calls(
+                    lambda: torch_two_stage(tbp, tbg, tqi, tqg, k, top_images, 3, bank.grid), sync, repeats)
+                tmap, _ = torch_two_stage(tbp, tbg, tqi, tqg, k, top_images, 3, bank.grid)
+            jmap, _ = scorer(qi, qg)
+            row["two_stage_max_map_diff"] = float(np.abs(np.asarray(jmap) - tmap.cpu().numpy()).max())
+            _, ji = K.knn(q, keys, k)
+            row["index_agreement"] = float(np.mean(np.asarray(ji) == ti.cpu().numpy()))
+            row["knn_ratio"] = row["ivadjax_knn_s"] / row["torch_knn_s"]
+            row["two_stage_ratio"] = row["ivadjax_two_stage_s"] / row["torch_two_stage_s"]
+            line += (f" {row['torch_knn_s'] * 1e3:9.2f} {row['knn_ratio']:13.2f}x {row['index_agreement']:6.3f}"
+                     f" | {row['ivadjax_two_stage_s'] * 1e3:19.3f} {row['torch_two_stage_s'] * 1e3:17.3f}"
+                     f" {row['two_stage_ratio']:5.2f}x {row['two_stage_max_map_diff']:9.1e}")
+            del tq, tkeys, tbp, tbg, tqi, tqg
+        else:
+            line += f" {'-':>9s} {'-':>14s} {'-':>6s} | {row['ivadjax_two_stage_s'] * 1e3:19.3f}"
+        print(line, flush=True)
+        rows.append(row)
+        del bank_p, bank_g, keys, bank, scorer
+    print("(times: best of the repeats; ratio = ivadjax time / torch time, below 1 ivadjax is faster; "
+          "agree = fraction of equal neighbour indices)")
+    if json_path:
+        import json
+
+        with open(json_path, "w") as f:
+            json.dump({"device": dev_name, "torch": None if torch is None else torch.__version__,
+                       "rows": rows}, f, indent=1)
+        print(f"wrote {json_path}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bank", type=int, default=39_200, help="bank rows for the search table")
@@ -209,6 +379,12 @@ def main(argv=None):
     ap.add_argument(
         "--sweep-sizes", type=str, default="10000,30000,100000,300000,1000000", help="bank sizes for --gpu-sweep"
     )
+    ap.add_argument("--torch-sweep", action="store_true",
+                    help="exact search and two-stage scoring against PyTorch on the default device")
+    ap.add_argument("--torch-sizes", type=str, default="10000,100000,1000000,10000000",
+                    help="bank sizes (patches) for --torch-sweep")
+    ap.add_argument("--torch-queries", type=int, default=1568, help="queries of the --torch-sweep search")
+    ap.add_argument("--json", default=None, help="write the --torch-sweep rows to this JSON file")
     args = ap.parse_args(argv)
 
     cores = os.cpu_count()
@@ -219,6 +395,10 @@ def main(argv=None):
         f"python {platform.python_version()}, {cores} cores, "
         f"faiss {faiss.__version__ + f' ({faiss.omp_get_max_threads()} threads)' if faiss is not None else 'not installed'}"
     )
+    if args.torch_sweep:
+        sizes = [int(s) for s in args.torch_sizes.split(",")]
+        torch_sweep(args.dim, 196, args.k, args.top_images, args.torch_queries, args.repeats, sizes, args.json)
+        return
     if args.gpu_sweep:
         sizes = [int(s) for s in args.sweep_sizes.split(",")]
         gpu_sweep(args.dim, args.dim, 196, args.k, args.top_images, args.repeats, sizes)

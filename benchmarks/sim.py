@@ -15,6 +15,13 @@ Examples::
 
     python benchmarks/sim.py                               # accelerator defaults
     JAX_PLATFORMS=cpu python benchmarks/sim.py --sizes 64,256 --episodes 256
+    python benchmarks/sim.py --no-mjx --no-native --no-e2e --render   # renderer frames/s only
+
+``--render`` times MuJoCo's renderer alone (EGL; frames of ``--render-episodes``
+episodes of joint positions around the model's rest pose, ``--image-size`` pixels,
+with segmentation or without) for each renderer process count of ``--render-workers``
+(default: 1 and ``_render.default_workers()``), and prints frames per second, the
+speed-up over one process, and the pool's start-up time.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ import os
 import platform
 import sys
 import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
 
 try:
     import ivadjax  # noqa: F401
@@ -35,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ivadjax import sim
-from ivadjax.sim import _mjx_backend, _native_backend, _rollout
+from ivadjax.sim import _mjx_backend, _native_backend, _render, _rollout
 
 
 def _plans(task, n: int, seed: int = 0):
@@ -80,6 +89,58 @@ def bench_native(task, n: int, nthread: int, repeats: int) -> dict:
     return dict(backend=f"native ({nthread} threads)", B=n, run_s=run, compile_s=0.0, steps_per_s=_steps(task, n) / run)
 
 
+def compile_check(task, batches, chunk_size) -> None:
+    """MJX rollouts of several batch sizes: seconds each and compiled simulator shapes."""
+    fn = _mjx_backend.simulate_fn(task)
+    print(f"\ncompile check: MJX rollouts of {batches} episodes (chunk size "
+          f"{chunk_size or 'default'}) on {jax.devices()[0].device_kind}")
+    for i, b in enumerate(batches):
+        t0 = time.perf_counter()
+        ep = sim.rollout(task, jax.random.PRNGKey(10 + i), b, backend="mjx", chunk_size=chunk_size)
+        jax.block_until_ready(ep.features)
+        size = fn._cache_size() if hasattr(fn, "_cache_size") else "?"
+        print(f"  B={b:>6}: {time.perf_counter() - t0:7.1f} s, compiled simulator shapes so far: {size}", flush=True)
+
+
+def bench_render(args) -> None:
+    """Frames per second of MuJoCo's renderer for several renderer process counts."""
+    from ivadjax.sim._model import load_model
+
+    task = sim.make_task(args.task, image_size=args.image_size)
+    m = load_model(task.spec.xml)
+    Tf = len(range(task.frame_every - 1, task.num_frames, task.frame_every))
+    B = args.render_episodes
+    rng = np.random.default_rng(0)
+    qpos = (np.asarray(m.qpos0, np.float32) + rng.uniform(-0.3, 0.3, (B, Tf, m.nq))).astype(np.float32)
+    mocap = np.broadcast_to(np.asarray(m.body_pos[m.body_mocapid >= 0], np.float32)[None], (B, m.nmocap, 3))
+    counts = ([int(w) for w in args.render_workers.split(",")] if args.render_workers
+              else sorted({1, _render.default_workers()}))
+    n = B * Tf
+    print(f"\nrender: {task.name}, {B} episodes x {Tf} frames = {n} frames of {args.image_size}x"
+          f"{args.image_size}{' + segmentation' if args.segmentation else ''}; MUJOCO_GL="
+          f"{os.environ.get('MUJOCO_GL')}; {_render._cores()} CPU cores; default workers "
+          f"{_render.default_workers()}", flush=True)
+    saved = _render.MIN_PARALLEL_FRAMES
+    _render.MIN_PARALLEL_FRAMES = 0  # time the pool at any size
+    base = None
+    ref = None
+    print(f"{'workers':>8}{'frames/s':>12}{'speed-up':>10}{'start-up s':>12}{'same frames':>13}")
+    try:
+        for w in counts:
+            t0 = time.perf_counter()  # start the pool (and each worker's GL context) once
+            _render.render_frames(task, qpos[: 2 * w], mocap[: 2 * w], segmentation=args.segmentation, workers=w)
+            startup = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            rgb, _ = _render.render_frames(task, qpos, mocap, segmentation=args.segmentation, workers=w)
+            fps = n / (time.perf_counter() - t0)
+            base = base or fps
+            same = "-" if ref is None else ("yes" if np.array_equal(rgb, ref) else "NO")
+            ref = rgb if ref is None else ref
+            print(f"{w:>8}{fps:>12,.0f}{fps / base:>9.2f}x{startup:>12.1f}{same:>13}", flush=True)
+    finally:
+        _render.MIN_PARALLEL_FRAMES = saved
+
+
 def main(argv=None) -> int:
     accel = jax.default_backend() != "cpu"
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -93,6 +154,14 @@ def main(argv=None) -> int:
     p.add_argument("--no-native", action="store_true", help="skip the native backend")
     p.add_argument("--no-e2e", action="store_true", help="skip the end-to-end rollout")
     p.add_argument("--render", action="store_true", help="also time frame rendering (needs an OpenGL context)")
+    p.add_argument("--compile-check", default=None,
+                   help="comma-separated batch sizes: roll each out with MJX and print the time and the "
+                        "number of compiled simulator shapes (one per task and chunk size expected)")
+    p.add_argument("--render-workers", default=None,
+                   help="comma-separated renderer process counts (default: 1 and the default count)")
+    p.add_argument("--render-episodes", type=int, default=64)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--segmentation", action="store_true", help="render segmentation too")
     args = p.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s]
     native_n = args.native_size or (1024 if accel else 256)
@@ -131,13 +200,10 @@ def main(argv=None) -> int:
         ratio = f"{r['steps_per_s'] / native:.2f}x" if native else "-"
         print(f"{r['backend']:<22}{r['B']:>8}{r['steps_per_s']:>16,.0f}{r['run_s']:>10.2f}{r['compile_s']:>11.1f}{ratio:>11}")
 
+    if args.compile_check:
+        compile_check(task, [int(b) for b in args.compile_check.split(",") if b], args.chunk_size)
     if args.render:
-        t = sim.make_task(args.task, image_size=64)
-        t0 = time.perf_counter()
-        ep = sim.rollout(t, jax.random.PRNGKey(1), 8, anomalies=("none",), render=True)
-        dt = time.perf_counter() - t0
-        n = ep.frames.shape[0] * ep.frames.shape[1]
-        print(f"\nrender: {n} frames of 64x64 with 8 episodes in {dt:.1f} s (simulation and compilation included)")
+        bench_render(args)
     return 0
 
 

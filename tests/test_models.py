@@ -441,3 +441,92 @@ def test_get_backbone_accepts_numpy_integers(random_backbones):
     assert type(other.input_size) is int and other.input_size == bb.input_size
     for a, b in zip(other.params["projection"], bb.params["projection"]):
         np.testing.assert_array_equal(a, b)
+
+
+# ----------------------------------------------------------------------------- batch-norm folding
+
+
+def _with_batch_norm_statistics(bb, seed=0):
+    """``bb`` with random running statistics and affine batch-norm parameters (random
+    initialisation leaves them at the identity, where folding would change nothing)."""
+    rng = np.random.default_rng(seed)
+    flat = flatten_names(bb.params["net"])
+    new = {}
+    for k, v in flat.items():
+        if k.endswith("running_var"):
+            v = rng.uniform(0.5, 1.5, v.shape)
+        elif k.endswith(("running_mean", "bias")) or (k.endswith("weight") and np.ndim(v) == 1):
+            v = (1.0 if k.endswith("weight") else 0.0) + rng.normal(0, 0.2, v.shape)
+        new[k] = jnp.asarray(v, jnp.float32)
+    from ivadjax.models._layers import unflatten_names
+
+    return bb.replace(params={**bb.params, "net": unflatten_names(new, bb.params["net"])})
+
+
+@pytest.mark.parametrize("name, pairs", [("mobilenet_v2", 52),
+                                         pytest.param("resnet18", 20, marks=pytest.mark.slow)])
+def test_folded_batch_norm_equals_the_network_as_loaded(name, pairs):
+    from ivadjax.models._backbone import _bn_pairs
+
+    size = 32  # the smallest input: the compile dominates this test
+    bb = _with_batch_norm_statistics(get_backbone(name, input_size=size))
+    assert len(_bn_pairs(name, size, bb.module_kwargs)) == pairs  # every conv + bn of the network
+    folded = bb.inference_params
+    assert bb.inference_params is folded  # computed once per backbone
+    names = flatten_names(folded["net"])
+    assert not any(k.endswith("running_var") for k in names)
+    assert len(names) == len(flatten_names(bb.params["net"])) - 3 * pairs  # 4 bn leaves -> 1 conv bias
+    images = _images(h=40, w=48)
+    x = bb.preprocess(images)
+    apply = jax.jit(bb.apply)
+    p_ref, g_ref = apply(bb.params, x)
+    p, g = apply(folded, x)  # the folded tree through the same function: BN is the identity there
+    assert float(jnp.abs(p - p_ref).max()) < 1e-5 and float(jnp.abs(g - g_ref).max()) < 1e-5
+    # The statistics matter: the same network without them gives other descriptors.
+    p_plain, _ = apply(get_backbone(name, input_size=size).params, x)
+    assert float(jnp.abs(p_plain - p_ref).max()) > 1e-3
+    # A backbone with other parameters folds its own.
+    other = bb.replace(params=get_backbone(name, input_size=size, key=jax.random.PRNGKey(3)).params)
+    assert other.inference_params is not folded
+    if name == "mobilenet_v2":  # extract and logits run on the folded parameters
+        pe, ge = bb.extract(images)
+        np.testing.assert_allclose(pe, p_ref, atol=1e-5)
+        np.testing.assert_allclose(ge, g_ref, atol=1e-5)
+        np.testing.assert_allclose(bb.logits(images), jax.jit(bb.apply_logits)(bb.params, x),
+                                   rtol=1e-4, atol=1e-4)
+
+
+def test_folded_network_matches_the_torch_reference():
+    # The reference fixtures (torchvision outputs for seeded weights, with non-trivial
+    # batch-norm statistics) against the folded parameters, at the reference tolerance.
+    import pathlib
+    import tempfile
+
+    pytest.importorskip("safetensors.numpy")
+    from test_backbone_reference import RTOL, Loaded
+
+    with tempfile.TemporaryDirectory() as tmp:
+        m = Loaded("mobilenet_v2", pathlib.Path(tmp))
+    out, (patches, global_features) = m.forward(m.bb.inference_params, m.x)
+    errs = m.network_errors(out)
+    bad = {k: e for k, e in errs.items() if not e[1] <= RTOL}
+    assert not bad, bad
+    np.testing.assert_allclose(patches, m.patches, atol=1e-5)
+    np.testing.assert_allclose(global_features, m.global_features, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_bfloat16_is_opt_in_and_close():
+    bb = get_backbone("mobilenet_v2", input_size=32)
+    assert bb.compute_dtype == "float32"
+    half = get_backbone("mobilenet_v2", input_size=32, compute_dtype="bfloat16")
+    images = _images(h=40, w=48)
+    p, g = bb.extract(images)
+    ph, gh = half.extract(images)
+    assert ph.dtype == jnp.float32 and gh.dtype == jnp.float32
+    assert jax.tree_util.tree_leaves(half.inference_params["net"])[0].dtype == jnp.bfloat16
+    # bfloat16 keeps about 3 digits: close, but not equal.
+    cos = float(jnp.min(jnp.sum(g * gh, axis=-1)))
+    assert cos > 0.98 and float(jnp.abs(g - gh).max()) > 1e-6
+    with pytest.raises(ValueError, match="compute_dtype"):
+        get_backbone("mobilenet_v2", input_size=32, compute_dtype="float16")

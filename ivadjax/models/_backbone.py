@@ -21,13 +21,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import check_int, check_key
+from ivadjax._checks import check_choice, check_int, check_key, is_concrete
 
 from . import _features as F
+from ._layers import conv_bn_pairs, fold_batch_norm
 from ._registry import BACKBONES, BackboneSpec, spec_of
 from ._weights import bundled_weights_path, load_state_dict, load_torch_weights, random_params
 
-__all__ = ["Backbone", "get_backbone"]
+__all__ = ["Backbone", "get_backbone", "COMPUTE_DTYPES"]
+
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 @flax.struct.dataclass
@@ -40,12 +43,16 @@ class Backbone:
         spec: the registry entry (static).
         input_size: square input size S (static).
         module_kwargs: keyword arguments the network module was built with (static).
+        compute_dtype: ``"float32"`` (default) or ``"bfloat16"`` (opt-in): the dtype of
+            the network's activations and weights inside :meth:`extract` and
+            :meth:`logits`; descriptors are float32 either way (static).
     """
 
     params: Any
     spec: BackboneSpec = flax.struct.field(pytree_node=False)
     input_size: int = flax.struct.field(pytree_node=False)
     module_kwargs: Tuple[Tuple[str, Any], ...] = flax.struct.field(pytree_node=False, default=())
+    compute_dtype: str = flax.struct.field(pytree_node=False, default="float32")
 
     @property
     def name(self) -> str:
@@ -99,16 +106,42 @@ class Backbone:
             ValueError: wrong rank, channel count or dtype.
         """
         images_uint8 = F.check_images(images_uint8)
-        fn = _extract_fn(self.spec.name, self.input_size, self.module_kwargs)
-        return fn(self.params, jnp.asarray(images_uint8))
+        fn = _extract_fn(self.spec.name, self.input_size, self.module_kwargs, self.compute_dtype)
+        return fn(self.inference_params, jnp.asarray(images_uint8))
 
     def logits(self, images_uint8) -> jax.Array:
         """ImageNet logits ``[B, 1000]`` of uint8 ``[B, H, W, 3]`` images (CNNs with a head)."""
         images_uint8 = F.check_images(images_uint8)
         if not self.spec.has_head:
             raise ValueError(f"backbone {self.name!r} has no classifier head")
-        fn = _logits_extract_fn(self.spec.name, self.input_size, self.module_kwargs)
-        return fn(self.params, jnp.asarray(images_uint8))
+        fn = _logits_extract_fn(self.spec.name, self.input_size, self.module_kwargs, self.compute_dtype)
+        return fn(self.inference_params, jnp.asarray(images_uint8))
+
+    @property
+    def inference_params(self) -> Any:
+        """``params`` with every batch norm folded into its convolution, cast to
+        ``compute_dtype`` (what :meth:`extract` and :meth:`logits` run on).
+
+        Computed on first use from ``params`` (float64 on the host, then rounded
+        once) and kept with this instance; ``Backbone`` is immutable, so a backbone
+        with other parameters (``replace(params=...)``) computes its own. Under a
+        transformation (``params`` traced) the unfolded parameters are returned.
+        ``apply(inference_params, x)`` equals ``apply(params, x)`` up to float32
+        rounding.
+        """
+        cached = self.__dict__.get("_inference_params")
+        if cached is not None:
+            return cached
+        if not is_concrete(*jax.tree_util.tree_leaves(self.params)):
+            return self.params
+        pairs = _bn_pairs(self.spec.name, self.input_size, self.module_kwargs)
+        net = fold_batch_norm(self.params["net"], pairs) if pairs else self.params["net"]
+        if self.compute_dtype != "float32":
+            dtype = jnp.dtype(self.compute_dtype)
+            net = jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(dtype), net)
+        out = {**self.params, "net": net}
+        object.__setattr__(self, "_inference_params", out)  # a cache, not state: same values
+        return out
 
 
 # ----------------------------------------------------------------------------- pure functions
@@ -154,18 +187,68 @@ def _preprocess_fn(name: str, size: int):
     return jax.jit(lambda x: F.preprocess(x, size, spec.mean, spec.std))
 
 
+def _in_dtype(fn, dtype: str):
+    """``fn(params, x_f32)`` run with ``x`` cast to ``dtype``; every output leaf back to float32."""
+    if dtype == "float32":
+        return fn
+    dt = jnp.dtype(dtype)
+
+    def run(params, x):
+        out = fn(params, x.astype(dt))
+        return jax.tree_util.tree_map(lambda a: a.astype(jnp.float32), out)
+
+    return run
+
+
+def _extract_fn(name: str, size: int, module_kwargs=(), dtype: str = "float32"):
+    """Jitted ``(params, uint8 [B, H, W, 3]) -> (patches, global)`` (see ``_extract_jit``)."""
+    return _extract_jit(name, size, module_kwargs, dtype)
+
+
 @functools.lru_cache(maxsize=None)
-def _extract_fn(name: str, size: int, module_kwargs=()):
+def _extract_jit(name: str, size: int, module_kwargs, dtype: str):
+    """Jitted ``(params, uint8 [B, H, W, 3]) -> (patches, global)``: one XLA program
+    from the uint8 frames to the descriptors (resize, normalisation, network, heads).
+
+    Compiled once per input shape and parameter-tree structure; every Backbone of
+    one architecture and size shares it.
+    """
     spec = BACKBONES[name]
-    apply = _apply_fn(name, size, module_kwargs)
+    module = _module(name, module_kwargs)
+    g = size // spec.patch_stride
+    net = _in_dtype(lambda p, x: module.apply({"params": p}, x), dtype)
+
+    def extract(params, images_uint8):
+        x = F.preprocess(images_uint8, size, spec.mean, spec.std)  # [B, S, S, 3] float32
+        out = net(params["net"], x)
+        if spec.kind == "vit":
+            tokens = out["tokens"]  # [B, h, w, C]
+            b, h, w, c = tokens.shape
+            return F.l2_normalize(tokens), F.token_global(tokens.reshape(b, h * w, c))
+        patches = F.multi_stage_patches(out["stages"], params["projection"], (g, g))
+        return patches, F.l2_normalize(out["pooled"])
+
+    return jax.jit(extract)
+
+
+def _logits_extract_fn(name: str, size: int, module_kwargs=(), dtype: str = "float32"):
+    return _logits_extract_jit(name, size, module_kwargs, dtype)
+
+
+@functools.lru_cache(maxsize=None)
+def _logits_extract_jit(name: str, size: int, module_kwargs, dtype: str):
+    spec = BACKBONES[name]
+    apply = _in_dtype(_logits_fn(name, module_kwargs), dtype)
     return jax.jit(lambda params, x: apply(params, F.preprocess(x, size, spec.mean, spec.std)))
 
 
 @functools.lru_cache(maxsize=None)
-def _logits_extract_fn(name: str, size: int, module_kwargs=()):
+def _bn_pairs(name: str, size: int, module_kwargs=()):
+    """``(conv, batch norm, eps)`` paths of the network that fold (traced, never run)."""
     spec = BACKBONES[name]
-    apply = _logits_fn(name, module_kwargs)
-    return jax.jit(lambda params, x: apply(params, F.preprocess(x, size, spec.mean, spec.std)))
+    if spec.kind != "cnn":
+        return ()
+    return conv_bn_pairs(_module(name, module_kwargs), (1, size, size, 3), head=spec.has_head)
 
 
 @functools.lru_cache(maxsize=None)
@@ -181,7 +264,7 @@ def _param_shapes(name: str, size: int, module_kwargs=()):
 
 def get_backbone(name: str, *, weights: Optional[str | os.PathLike] = None,
                  input_size: Optional[int] = None, key: Optional[jax.Array] = None,
-                 projection_seed: int = 0) -> Backbone:
+                 projection_seed: int = 0, compute_dtype: str = "float32") -> Backbone:
     """Build a feature extractor.
 
     Args:
@@ -196,6 +279,9 @@ def get_backbone(name: str, *, weights: Optional[str | os.PathLike] = None,
         key: PRNG key for ``weights=None``; defaults to ``jax.random.PRNGKey(0)``.
         projection_seed: seed of the fixed channel projections (CNNs). Features
             from backbones with different seeds are not comparable.
+        compute_dtype: ``"float32"`` (default) or ``"bfloat16"``, an opt-in for
+            accelerators: the network runs in bfloat16 (about 3 significant
+            digits), the descriptors are computed and returned in float32.
 
     Returns:
         A :class:`Backbone`.
@@ -213,6 +299,7 @@ def get_backbone(name: str, *, weights: Optional[str | os.PathLike] = None,
     if key is not None:
         check_key("key", key)
     projection_seed = check_int("projection_seed", projection_seed, minimum=0)
+    check_choice("compute_dtype", compute_dtype, COMPUTE_DTYPES)
 
     state_dict, source = None, None
     if weights is None:
@@ -242,4 +329,5 @@ def get_backbone(name: str, *, weights: Optional[str | os.PathLike] = None,
     if spec.kind == "cnn":
         params["projection"] = tuple(jnp.asarray(p) for p in
                                      F.make_projections(spec.stage_channels, 128, projection_seed))
-    return Backbone(params=params, spec=spec, input_size=size, module_kwargs=mk)
+    return Backbone(params=params, spec=spec, input_size=size, module_kwargs=mk,
+                    compute_dtype=compute_dtype)

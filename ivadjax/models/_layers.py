@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "Conv2d", "BatchNorm2d", "Linear", "LayerNorm", "conv_bn", "conv2d",
     "torch_to_flax", "flax_to_torch", "flatten_names", "unflatten_names",
+    "conv_bn_pairs", "fold_batch_norm",
 ]
 
 Padding = Union[int, str]
@@ -61,7 +62,9 @@ class Conv2d(nn.Module):
         init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
         w = self.param("weight", init, (k, k, in_features // self.groups, self.features))  # HWIO
         y = conv2d(x, w.astype(x.dtype), self.stride, self.padding, self.groups)
-        if self.use_bias:
+        # A batch norm folded into this convolution (``fold_batch_norm``) leaves a bias
+        # in the parameters even where the architecture has none.
+        if self.use_bias or (not self.is_initializing() and self.has_variable("params", "bias")):
             y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(x.dtype)
         return y
 
@@ -147,6 +150,8 @@ class BatchNorm2d(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: ``[..., C]`` -> same shape."""
+        if not self.is_initializing() and not self.has_variable("params", "running_var"):
+            return x  # folded into the preceding convolution (``fold_batch_norm``)
         c = x.shape[-1]
         weight = self.param("weight", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
@@ -260,3 +265,88 @@ def unflatten_names(flat: dict, like) -> dict:
         return flat[".".join(prefix)]
 
     return walk((), like)
+
+
+# ----------------------------------------------------------------------------- batch-norm folding
+
+
+def conv_bn_pairs(module: nn.Module, x_shape: Tuple[int, ...], **call_kwargs):
+    """The ``(conv path, batch-norm path, eps)`` of every ``BatchNorm2d`` of ``module``
+    that reads exactly the output of a ``Conv2d``.
+
+    Found by tracing ``module.init`` abstractly (nothing runs) with the two layers'
+    calls intercepted: a batch norm pairs with the convolution whose output array it
+    receives. Paths are tuples of parameter-tree keys (``("features.0.0",)``).
+
+    Args:
+        module: a flax module built from :class:`Conv2d` and :class:`BatchNorm2d`.
+        x_shape: input shape for the trace, e.g. ``(1, 224, 224, 3)``.
+        **call_kwargs: extra keyword arguments of the module's call.
+
+    Returns:
+        Tuple of ``(conv_path, bn_path, eps)``.
+    """
+    pairs, convs = [], []
+
+    def interceptor(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if context.method_name != "__call__":
+            return out
+        mod = context.module
+        if isinstance(mod, Conv2d):
+            convs.append((out, tuple(mod.path)))
+        elif isinstance(mod, BatchNorm2d) and args:
+            for y, path in reversed(convs):
+                if y is args[0]:
+                    pairs.append((path, tuple(mod.path), float(mod.eps)))
+                    break
+        return out
+
+    x = jax.ShapeDtypeStruct(tuple(x_shape), jnp.float32)
+    with nn.intercept_methods(interceptor):
+        jax.eval_shape(lambda k, x: module.init(k, x, **call_kwargs), jax.random.PRNGKey(0), x)
+    return tuple(pairs)
+
+
+def fold_batch_norm(params, pairs):
+    """Fold inference-mode batch norms into the convolutions before them.
+
+    ``bn(conv(x, w) + b) = conv(x, w * s) + (b - mean) * s + beta`` with
+    ``s = gamma / sqrt(var + eps)`` per output channel, computed in float64 on the
+    host and rounded once to the kernel's dtype, so the folded network equals the
+    original up to float32 rounding. The batch-norm leaves are dropped: on a folded
+    parameter tree :class:`BatchNorm2d` is the identity and :class:`Conv2d` adds its
+    ``bias``. This saves one pass over the activations per convolution (on GPUs the
+    bias and the activation fuse into the convolution's or GEMM's epilogue).
+
+    Args:
+        params: nested network parameters (concrete arrays), conv kernels HWIO
+            ``[k, k, I, O]``.
+        pairs: ``(conv_path, bn_path, eps)`` from :func:`conv_bn_pairs`.
+
+    Returns:
+        A new nested dict of jax arrays (the input is not modified).
+    """
+    def copy(node):
+        return {k: copy(v) for k, v in node.items()} if hasattr(node, "items") else node
+
+    out = copy(params)
+
+    def node(path):
+        n = out
+        for p in path:
+            n = n[p]
+        return n
+
+    for conv_path, bn_path, eps in pairs:
+        conv, bn = node(conv_path), node(bn_path)
+        dtype = np.asarray(conv["weight"]).dtype
+        w = np.asarray(conv["weight"], np.float64)  # [k, k, I, O]
+        s = np.asarray(bn["weight"], np.float64) / np.sqrt(np.asarray(bn["running_var"], np.float64) + eps)  # [O]
+        b = np.asarray(conv["bias"], np.float64) if "bias" in conv else 0.0
+        shift = (b - np.asarray(bn["running_mean"], np.float64)) * s + np.asarray(bn["bias"], np.float64)
+        conv["weight"] = jnp.asarray((w * s).astype(dtype))
+        conv["bias"] = jnp.asarray(shift.astype(dtype))
+        parent = node(bn_path[:-1])
+        del parent[bn_path[-1]]
+    return out

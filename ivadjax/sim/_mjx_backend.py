@@ -1,9 +1,15 @@
-"""MJX backend: ``jax.vmap`` of the open-loop rollout over jobs, compiled once per task.
+"""MJX backend: ``jax.vmap`` of the open-loop rollout over jobs, compiled once per physics.
 
 One job is a ``lax.scan`` over control frames; each frame writes the plan's actuator
 targets and external body forces into ``mjx.Data`` and takes ``task.substeps``
 ``mjx.step`` calls. The randomised model fields are replaced per job inside the vmap
 (``Model.tree_replace``), so one compiled function serves every episode.
+
+The compiled simulator is cached on what the physics reads, ``(MJCF model,
+substeps, force body)`` (:func:`physics_key`), not on the whole task: tasks that
+differ only in labels, noise, randomisation ranges or cameras share it. XLA compiles
+it once per chunk shape (jobs ``J``, control frames ``T``); ``rollout`` pads every
+chunk to one size per task, so batches of any size reuse one executable.
 """
 
 from __future__ import annotations
@@ -54,12 +60,22 @@ def _simulate_one_impl(mx, substeps: int, body: int, plan: Plan) -> Signals:
     return sig
 
 
+def physics_key(task) -> tuple:
+    """``(xml, substeps, force_body)``: every task field the MJX simulator reads."""
+    return (task.spec.xml, int(task.substeps), task.spec.force_body)
+
+
 @functools.lru_cache(maxsize=None)
+def _simulator(xml: str, substeps: int, force_body: str):
+    mx = _put(xml)
+    body = body_id(load_model(xml), force_body)
+    return jax.jit(jax.vmap(functools.partial(_simulate_one, mx, substeps, body)))
+
+
 def simulate_fn(task):
-    """Jitted ``Plan[J] -> Signals[J]`` for ``task`` (the task is hashable; cached)."""
-    mx = _put(task.spec.xml)
-    body = body_id(load_model(task.spec.xml), task.spec.force_body)
-    return jax.jit(jax.vmap(functools.partial(_simulate_one, mx, task.substeps, body)))
+    """Jitted ``Plan[J] -> Signals[J]`` for ``task``, shared by every task with the same
+    :func:`physics_key` (cached)."""
+    return _simulator(*physics_key(task))
 
 
 def simulate(task, plans: Plan) -> Signals:

@@ -32,7 +32,7 @@ from ivadjax.sim._dmp import fit_dmp
 from ivadjax.sim._model import Signals
 from ivadjax.sim._spec import Task, episode_names
 
-__all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill"]
+__all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill", "mjx_chunk_size"]
 
 BACKENDS = ("auto", "native", "mjx")
 
@@ -183,6 +183,29 @@ def _round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
+def mjx_chunk_size(task: Task, num_jobs: int, platform: str) -> int:
+    """Default MJX jobs per simulator call: one compiled shape per task and platform.
+
+    On an accelerator every chunk, the last one and a batch smaller than the limit
+    included, is padded to ``task.spec.max_chunk`` jobs: the padded jobs run in parallel
+    at little cost, while a new size would cost a new compilation (tens of seconds).
+    On CPU, where padded jobs cost their full time, a batch below the limit (256) runs
+    at the next power of two of at least 8 jobs, so any batch size compiles one of a
+    few sizes (8, 16, ..., 256) and wastes less than half of a chunk.
+
+    Args:
+        task: the task (its ``spec.max_chunk``).
+        num_jobs: jobs of the batch (episodes plus nominal twins), at least 1.
+        platform: ``jax.default_backend()``.
+
+    Returns:
+        The chunk size ``C`` (jobs).
+    """
+    if platform != "cpu":
+        return int(task.spec.max_chunk)
+    return int(min(_MJX_CPU_CHUNK, max(8, 1 << (max(1, num_jobs) - 1).bit_length())))
+
+
 def _pad(idx: np.ndarray, size: int) -> np.ndarray:
     return np.concatenate([idx, np.full(size - len(idx), idx[-1])])
 
@@ -208,6 +231,7 @@ def rollout(
     segmentation: bool = False,
     chunk_size: Optional[int] = None,
     nthread: Optional[int] = None,
+    render_workers: Optional[int] = None,
     progress: bool = False,
 ) -> Episodes:
     """Simulate ``num_episodes`` labelled executions of ``task``.
@@ -231,11 +255,17 @@ def rollout(
             for headless machines) every ``task.frame_every`` control frames.
         segmentation: also render per-pixel segmentation classes
             (``task.segmentation_classes``); implies ``render``.
-        chunk_size: jobs per simulator call (episodes plus twins); default: a memory
-            bound for the native backend, up to the task's limit for MJX on an
-            accelerator, 256 for MJX on CPU. Smaller bounds memory; the result does
-            not depend on it.
+        chunk_size: jobs per simulator call (episodes plus twins); every call, the
+            last one included, is padded to it. Default: a memory bound for the
+            native backend; for MJX the task's limit on an accelerator and the next
+            power of two (8 to 256) on CPU (:func:`mjx_chunk_size`), so one compiled
+            simulator serves batches of any size. Smaller bounds memory; the result
+            depends on it only through float32 rounding.
         nthread: CPU threads of the native backend (default: all cores).
+        render_workers: renderer processes for ``render`` (one OpenGL context each,
+            episodes split between them); default ``_render.default_workers()``
+            (1 on machines of up to 2 cores, else up to 8). The frames are the same
+            for any number.
         progress: show a progress bar over chunks.
 
     Returns:
@@ -255,6 +285,8 @@ def rollout(
         chunk_size = check_positive_int("chunk_size", chunk_size)
     if nthread is not None:
         nthread = check_positive_int("nthread", nthread)
+    if render_workers is not None:
+        render_workers = check_positive_int("render_workers", render_workers)
     key = jnp.asarray(check_key("key", key))
     backend = _resolve_backend(backend)
     render = render or segmentation
@@ -283,8 +315,7 @@ def rollout(
     else:
         from ivadjax.sim import _mjx_backend as mb
 
-        C = chunk_size or (_MJX_CPU_CHUNK if jax.default_backend() == "cpu" else spec.max_chunk)
-        C = min(C, _round_up(J, 8))  # a batch smaller than the limit compiles at its own size
+        C = chunk_size or mjx_chunk_size(task, J, jax.default_backend())
     C = max(2, int(C))  # an episode and its twin always share a chunk
 
     frame_index = np.arange(task.frame_every - 1, T, task.frame_every, dtype=np.int32)
@@ -341,7 +372,8 @@ def rollout(
 
         qpos = np.concatenate(qpos_frames, axis=0)
         mocap = np.concatenate(mocap_frames, axis=0)
-        rgb, seg = _render.render_frames(task, qpos, mocap, segmentation=segmentation)
+        rgb, seg = _render.render_frames(task, qpos, mocap, segmentation=segmentation,
+                                         workers=render_workers)
         images = dict(frames=rgb)
         if segmentation:
             images.update(segmentation=seg)
