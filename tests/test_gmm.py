@@ -113,6 +113,40 @@ def test_tight_far_cluster_uses_exact_covariance():
                                np.var(a.astype(np.float64), axis=0) + 1e-6, rtol=5e-2)
 
 
+@pytest.mark.parametrize("options", [dict(estep="planes"), dict(estep="gemm"),
+                                     dict(estep="planes", block=4)])
+def test_em_kernel_forms_agree(options):
+    # The E-step forms (rows on CPUs, planes on GPUs, GEMM for large D) and the
+    # blocked convergence check (GPUs) give the fit of the default form.
+    x = separated_data(6, 150, 3, 3)
+    w = np.ones(len(x), np.float32)
+    args = (x, w, jax.random.key(2), np.float32(1e-4), np.float32(1e-6))
+    kw = dict(k=3, covariance_type="full", max_iter=60, init="kmeans++")
+    ref = G._em._fit(*args, **kw, estep="rows")
+    got = G._em._fit(*args, **kw, **options)
+    assert int(got.n_iter) == int(ref.n_iter) and bool(got.converged)
+    np.testing.assert_allclose(got.means, ref.means, atol=1e-4)
+    np.testing.assert_allclose(got.covariances, ref.covariances, atol=1e-4)
+    np.testing.assert_allclose(float(got.log_likelihood), float(ref.log_likelihood), atol=1e-5)
+
+
+def test_vmap_reruns_exactly_only_where_needed():
+    # One member has a tight, far cluster (the moment form cancels, the fit reruns
+    # with exact covariances); the other does not. Both match their single fits.
+    rng = np.random.default_rng(5)
+    tight = np.concatenate([rng.normal(size=(200, 3)) * 1e-3 + 100.0, rng.normal(size=(200, 3))])
+    xs = np.stack([tight, separated_data(7, 200, 3, 2)]).astype(np.float32)
+    keys = jax.random.split(jax.random.key(1), 2)
+    batched = jax.vmap(lambda x, key: G.fit_gmm(x, 2, key=key, tol=1e-7, max_iter=100))(xs, keys)
+    for i in range(2):
+        single = G.fit_gmm(xs[i], 2, key=keys[i], tol=1e-7, max_iter=100)
+        np.testing.assert_allclose(batched.covariances[i], single.covariances, rtol=1e-3,
+                                   atol=1e-9)
+        np.testing.assert_allclose(batched.means[i], single.means, atol=1e-4)
+    small = np.asarray(batched.covariances[0])[np.argmax(np.asarray(batched.means[0])[:, 0])]
+    np.testing.assert_allclose(np.diag(small), np.var(tight[:200], axis=0) + 1e-6, rtol=5e-2)
+
+
 def test_tol_zero_runs_exactly_max_iter():
     x = separated_data(0, 100, 2, 2)
     g = G.fit_gmm(x, 2, key=jax.random.key(0), tol=0.0, max_iter=7)

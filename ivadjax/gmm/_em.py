@@ -1,4 +1,4 @@
-"""Expectation-maximisation for Gaussian mixtures, in one jitted ``lax.while_loop``.
+"""Expectation-maximisation for Gaussian mixtures, in one jitted loop.
 
 One iteration (seed 002 fits its GMM this way on the demonstrations):
 
@@ -9,12 +9,27 @@ One iteration (seed 002 fits its GMM this way on the demonstrations):
 
 with optional sample weights ``w_n`` (0 masks a padded sample out).
 
-How it is made fast (N = 100k, D = 9, K = 10 is a typical size): for small D the
-E-step is written as fused multiply-adds over the precision Cholesky factors (one
-loop over the data per component, no ``[N, K, D]`` intermediate), and the M-step is
-a single GEMM of the responsibilities with fixed moment features ``[x x^T, x]``;
-a component for which float32 cancellation would make that inaccurate gets its
-covariance recomputed exactly in the centred form. For larger D both steps use batched matrix products instead.
+How it is made fast (N = 100k, D = 9, K = 10 is a typical size; the same kernels
+serve the CPU and the GPU). For small D:
+
+- the data are centred once and stored as planes ``[C, D, L]`` (samples minor, in C
+  chunks of at most 32768), with fixed moment features ``[x x^T, x, 1]``;
+- E-step: the K squared Mahalanobis distances ``||(x - mu_k) U_k||^2`` (``U_k`` the
+  precision Cholesky factor) as D(D+1)/2 multiply-adds of length-L planes, fused
+  passes that read the data once (one per component on a CPU, one ``[C, K, L]``
+  kernel on a GPU); then an elementwise log-sum-exp over K;
+- M-step: one full-precision GEMM ``resp[C, K, L] @ feats[C, L, D(D+3)/2 + 1]`` gives
+  every component's weighted moments and ``N_k``, and
+  ``Sigma_k = E_k[x x^T] - mu_k mu_k^T``; one Cholesky factorisation and one
+  triangular solve give ``U_k``;
+- no branch inside the loop: the moment form is used optimistically and a flag
+  records whether float32 cancellation made some component untrustworthy; only
+  then is the fit rerun with that component's covariance recomputed exactly in the
+  centred form (also under ``jax.vmap``, where only a batch with such a member pays);
+- ``tol = 0`` runs a ``fori_loop`` with a static trip count; otherwise convergence is
+  checked once per block of iterations (one host round trip per block on a GPU).
+
+For larger D both steps use batched matrix products instead.
 """
 
 from __future__ import annotations
@@ -28,39 +43,15 @@ import numpy as np
 
 from ivadjax._checks import (as_float_array, check_choice, check_positive_int,
                              is_concrete)
-from ivadjax.gmm._mixture import (COVARIANCE_TYPES, GMM, _log_det_prec_chol,
-                                  _weighted_log_densities, precision_cholesky)
+from ivadjax.gmm._mixture import COVARIANCE_TYPES, GMM, _log_det_prec_chol
 
 __all__ = ["fit_gmm", "INITS"]
 
 INITS = ("kmeans++", "random")
+_ESTEPS = ("rows", "planes", "gemm")
 
 # Added to every N_k so that an empty component gives finite means (as scikit-learn).
 _NK_FLOOR = 10.0 * float(np.finfo(np.float32).eps)
-
-
-def _m_step(x: jax.Array, resp: jax.Array, reg_covar, covariance_type: str) -> GMM:
-    """Mixture parameters from weighted responsibilities ``resp[N, K]`` (r_nk * w_n)."""
-    d = x.shape[1]
-    nk = jnp.sum(resp, axis=0) + _NK_FLOOR  # [K]
-    means = (resp.T @ x) / nk[:, None]  # [K, D]
-    # Centred per component (not E[xx^T] - mu mu^T): in float32 the uncentred form
-    # cancels catastrophically for tight, far-away clusters and can lose
-    # positive-definiteness.
-    diff = x[None, :, :] - means[:, None, :]  # [K, N, D]
-    weighted = diff * resp.T[:, :, None]
-    if covariance_type == "full":
-        cov = jnp.einsum("knd,kne->kde", weighted, diff) / nk[:, None, None]
-    else:
-        cov = jax.vmap(jnp.diag)(jnp.sum(weighted * diff, axis=1) / nk[:, None])
-    cov = cov + reg_covar * jnp.eye(d, dtype=x.dtype)[None]
-    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))  # keep exactly symmetric
-    weights = nk / jnp.sum(nk)
-    zero = jnp.zeros((), x.dtype)
-    return GMM(weights=weights, means=means, covariances=cov,
-               precisions_cholesky=precision_cholesky(cov), log_likelihood=zero,
-               n_iter=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
-               covariance_type=covariance_type)
 
 
 def _kmeans_pp_resp(key, x: jax.Array, w: jax.Array, k: int) -> jax.Array:
@@ -91,164 +82,391 @@ def _kmeans_pp_resp(key, x: jax.Array, w: jax.Array, k: int) -> jax.Array:
     return jax.nn.one_hot(jnp.argmin(dist, axis=1), k, dtype=x.dtype)
 
 
-def _quadratic_rows(xt: jax.Array, means: jax.Array, prec: jax.Array) -> list:
-    """Squared Mahalanobis distances as K rows ``[N]``, for data ``xt[D, N]``.
 
-    For component k: ``sum_e (sum_{j<=e} (x_j - mu_kj) U_kje)^2`` with U upper
-    triangular, written as D(D+1)/2 scalar multiply-adds of length-N vectors. XLA
-    fuses each row into one loop that reads the data once; a batched GEMM would
-    write and re-read an ``[N, K, D]`` intermediate, several times slower on a CPU
-    for the small D of proprioceptive features.
+# --- data layout --------------------------------------------------------------------
+
+# Samples are laid out in C chunks of L <= _CHUNK (padded with zero-weight samples):
+# the moment GEMM then sums C partial sums of at most _CHUNK terms each instead of
+# one float32 sum over all N, which keeps its rounding small at N = 10M (float32
+# accumulation over millions of terms loses several digits of N_k).
+_CHUNK = 32768
+# Up to this many features the small-D kernels below are used (planes E-step,
+# moment-feature M-step, unrolled Cholesky); above it, batched matrix products.
+_MAX_SMALL_DIMS = 16
+
+
+def _chunking(n: int) -> tuple[int, int]:
+    """``(C, L)``: the fewest chunks of at most ``_CHUNK`` samples, L a multiple of 128."""
+    c = -(-n // _CHUNK)
+    if c == 1:
+        return 1, n
+    length = -(-n // c)
+    return c, -(-length // 128) * 128
+
+
+def _to_planes(a: jax.Array, c: int, length: int) -> jax.Array:
+    """``a[N, ...]`` -> ``[C, ..., L]`` zero-padded, the sample axis minor (contiguous rows)."""
+    n = a.shape[0]
+    a = jnp.pad(a, [(0, c * length - n)] + [(0, 0)] * (a.ndim - 1))
+    a = a.reshape((c, length) + a.shape[1:])
+    return jnp.moveaxis(a, 1, -1)
+
+
+def _moment_features(xt: jax.Array) -> jax.Array:
+    """``[C, L, P + D + 1]``: the P = D(D+1)/2 products ``x_i x_j`` (i <= j), ``x`` and 1.
+
+    The column of ones makes the same GEMM return ``N_k = sum_n r_nk``.
     """
-    k, d = means.shape
+    d = xt.shape[1]
+    i, j = np.triu_indices(d)
+    x = jnp.swapaxes(xt, 1, 2)  # [C, L, D]
+    return jnp.concatenate([x[..., i] * x[..., j], x, jnp.ones_like(x[..., :1])], axis=-1)
+
+
+def _factor(cov: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(L, U)`` for ``cov[K, D, D]``: lower Cholesky factor and ``U = L^{-T}``.
+
+    One factorisation per iteration serves both the positive-definiteness check and
+    the precision factor (a triangular solve, never an explicit inverse).
+    """
+    chol = jnp.linalg.cholesky(cov)
+    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
+    inv_l = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+    return chol, jnp.swapaxes(inv_l, -1, -2)
+
+
+# --- E-step ---------------------------------------------------------------------------
+
+def _log_norm_consts(gmm: GMM) -> jax.Array:
+    """``[K]``: ``log pi_k + log det U_k - D/2 log 2 pi``."""
+    d = gmm.means.shape[-1]
+    return jnp.log(gmm.weights) + _log_det_prec_chol(gmm.precisions_cholesky) \
+        - 0.5 * d * math.log(2.0 * math.pi)
+
+
+def _log_density_rows(gmm: GMM, xt: jax.Array, unit: jax.Array) -> list:
+    """K rows ``[C, L]`` of ``log pi_k + log N(x | mu_k, Sigma_k)`` for ``xt[C, D, L]``.
+
+    ``||(x - mu_k) U_k||^2 = sum_e (sum_{j<=e} (x_j - mu_kj) U_kje)^2`` as D(D+1)/2
+    scalar multiply-adds of ``[C, L]`` planes per component: one fused loop per row
+    that reads the data once and differences before it multiplies (no
+    ``x U - mu U`` cancellation), where a GEMM would write and re-read a
+    ``[N, K, D]`` intermediate (K D floats per sample, 10x the data).
+
+    Each row is divided by ``unit`` (a 1 computed at run time): XLA removes
+    ``optimization_barrier`` before fusion, and a division is an operation it does
+    not duplicate, so each row is computed once and materialised instead of being
+    fused into (and recomputed by) each of its K + 2 consumers in the log-sum-exp.
+    """
+    k, d = gmm.means.shape
+    prec = gmm.precisions_cholesky
+    const = _log_norm_consts(gmm)
     rows = []
     for c in range(k):
-        diff = [xt[j] - means[c, j] for j in range(d)]
-        total = 0.0
+        diff = [xt[:, j] - gmm.means[c, j] for j in range(d)]
+        maha = 0.0
         for e in range(d):
             y = diff[0] * prec[c, 0, e]
             for j in range(1, e + 1):
                 y = y + diff[j] * prec[c, j, e]
-            total = total + y * y
-        rows.append(total)
+            maha = maha + y * y
+        rows.append((const[c] - 0.5 * maha) / unit)
     return rows
 
 
-# Sizes up to which the unrolled E-step and the moment-feature M-step are used
-# (they unroll K D (D + 1) / 2 operations and build N x D (D + 1) / 2 features).
-_MAX_UNROLLED_TERMS = 2048
-_MAX_MOMENT_DIMS = 16
+def _log_densities_planes(gmm: GMM, xt: jax.Array, unit: jax.Array) -> jax.Array:
+    """``[C, K, L]``: the same log-densities as ``_log_density_rows``, vectorised over K.
+
+    One fused elementwise kernel over ``[C, K, L]`` (each output element one sample
+    and component); the form for GPUs, where XLA:CPU's loop over the middle K axis
+    is about 8x slower than the K separate rows.
+    """
+    _, d = gmm.means.shape
+    prec = gmm.precisions_cholesky
+    diff = [xt[:, j, None, :] - gmm.means[None, :, j, None] for j in range(d)]  # [C, K, L]
+    maha = 0.0
+    for e in range(d):
+        y = diff[0] * prec[None, :, 0, e, None]
+        for j in range(1, e + 1):
+            y = y + diff[j] * prec[None, :, j, e, None]
+        maha = maha + y * y
+    return (_log_norm_consts(gmm)[None, :, None] - 0.5 * maha) / unit
 
 
-def _e_step(gmm: GMM, x: jax.Array, xt: jax.Array, w: jax.Array):
-    """E-step for data ``x[N, D]`` (and its transpose ``xt[D, N]``).
+def _log_densities_gemm(gmm: GMM, xt: jax.Array, unit: jax.Array) -> jax.Array:
+    """The same ``[C, K, L]`` log-densities through one GEMM ``[U_1 ... U_K]^T x``.
 
-    Returns:
-        (weighted mean log-likelihood ``[]``, weighted responsibilities ``[K, N]``).
+    ``y_k = U_k^T x - U_k^T mu_k`` (``[C, K, D, L]``), then a fused square-sum over D.
+    Used for large D, where the GEMM's efficiency wins over the planes' K D^2 / 2
+    scalar operations; it loses some precision for tight clusters far from the data
+    mean (``x U`` and ``mu U`` cancel).
     """
     k, d = gmm.means.shape
-    if k * d * (d + 1) // 2 <= _MAX_UNROLLED_TERMS:
-        return _e_step_planes(gmm, xt, w)
-    wld = _weighted_log_densities(gmm, x)  # [N, K] via one GEMM
-    log_norm = jax.nn.logsumexp(wld, axis=1)
-    resp = jnp.exp(wld - log_norm[:, None]).T * w[None]
-    return jnp.sum(w * log_norm) / jnp.sum(w), resp
+    prec = gmm.precisions_cholesky
+    w_stack = jnp.swapaxes(prec, 1, 2).reshape(k * d, d)  # [K*D, D], row (k, e) = U_k[:, e]
+    y = jax.lax.dot_general(w_stack, xt, (((1,), (1,)), ((), ())),
+                            precision=jax.lax.Precision.HIGHEST)  # [K*D, C, L]
+    b = jnp.einsum("kd,kde->ke", gmm.means, prec, precision=jax.lax.Precision.HIGHEST)
+    y = y.reshape(k, d, *y.shape[1:]) - b[:, :, None, None]
+    maha = jnp.moveaxis(jnp.sum(y * y, axis=1), 0, 1)  # [C, K, L]
+    return (_log_norm_consts(gmm)[None, :, None] - 0.5 * maha) / unit
 
 
-def _e_step_planes(gmm: GMM, xt: jax.Array, w: jax.Array):
-    """Unrolled E-step on transposed data ``xt[D, N]``.
+def _e_step(gmm: GMM, xt: jax.Array, w: jax.Array, estep: str):
+    """E-step on ``xt[C, D, L]`` with sample weights ``w[C, L]``.
+
+    ``estep`` picks how the log-densities are computed: ``"rows"`` (K fused rows,
+    fastest on a CPU), ``"planes"`` (one ``[C, K, L]`` kernel) or ``"gemm"``.
 
     Returns:
-        (weighted mean log-likelihood ``[]``, weighted responsibilities ``[K, N]``).
+        (weighted mean log-likelihood ``[]``, weighted responsibilities
+        ``w_n r_nk`` as ``[C, K, L]``).
     """
-    k, d = gmm.means.shape
-    const = _log_det_prec_chol(gmm.precisions_cholesky) + jnp.log(gmm.weights) \
-        - 0.5 * d * math.log(2.0 * math.pi)
-    maha = _quadratic_rows(xt, gmm.means, gmm.precisions_cholesky)
-    # Materialise the K rows once: otherwise XLA fuses each quadratic form into
-    # every consumer below and computes it several times over.
-    rows = jax.lax.optimization_barrier([const[c] - 0.5 * maha[c] for c in range(k)])
-    # logsumexp over the K rows as elementwise maxima and sums: it fuses into one
-    # loop, where XLA's CPU reduction over a short leading axis is ~10x slower.
+    k = gmm.means.shape[0]
+    # A run-time 1 (the weights' sum is >= 0), see _log_density_rows.
+    unit = jnp.where(jnp.sum(w) >= 0, 1.0, 2.0).astype(xt.dtype)
+    if estep == "rows":
+        rows = _log_density_rows(gmm, xt, unit)  # K x [C, L]
+    else:
+        ld = (_log_densities_planes if estep == "planes" else _log_densities_gemm)(
+            gmm, xt, unit)
+        rows = [ld[:, c] for c in range(k)]
+    # logsumexp over K as elementwise maxima and sums: it fuses into one loop, where
+    # XLA's CPU reduction over a short axis is ~10x slower.
     top = functools.reduce(jnp.maximum, rows)
     log_norm = top + jnp.log(functools.reduce(
-        jnp.add, [jnp.exp(jnp.maximum(r - top, -80.0)) for r in rows]))
+        jnp.add, [jnp.exp(jnp.maximum(r - top, -80.0)) for r in rows]))  # [C, L]
     # Responsibilities below e^-80 become exact zeros: exp of a clamped argument
     # never yields float32 denormals, which are slow on CPUs.
     resp = jnp.stack([jnp.where(r - log_norm < -80.0, 0.0,
-                                jnp.exp(jnp.maximum(r - log_norm, -80.0))) for r in rows])
-    resp = resp * w[None]  # [K, N]
-    return jnp.sum(w * log_norm) / jnp.sum(w), resp
+                                jnp.exp(jnp.maximum(r - log_norm, -80.0))) for r in rows],
+                     axis=1) * w[:, None]  # [C, K, L]
+    # Two-level sum (over L, then over C) for the same accumulation reason as _CHUNK.
+    ll = jnp.sum(jnp.sum(w * log_norm, axis=1)) / jnp.sum(w)
+    return ll, resp
 
 
-def _moment_features(x: jax.Array) -> jax.Array:
-    """``[N, P + D]``: the P = D(D+1)/2 products ``x_i x_j`` (i <= j), then ``x``."""
-    i, j = np.triu_indices(x.shape[1])
-    return jnp.concatenate([x[:, i] * x[:, j], x], axis=1)
+# --- M-step ---------------------------------------------------------------------------
+
+def _regularise(cov: jax.Array, reg_covar, covariance_type: str) -> jax.Array:
+    """``[K, D, D]`` -> diagonal part only for ``"diag"``, plus ``reg_covar I``."""
+    eye = jnp.eye(cov.shape[-1], dtype=cov.dtype)
+    if covariance_type == "diag":
+        cov = cov * eye
+    return cov + reg_covar * eye
 
 
-def _m_step_moments(feats: jax.Array, x: jax.Array, resp: jax.Array, reg_covar,
-                    covariance_type: str) -> GMM:
-    """M-step from one GEMM of the responsibilities with fixed moment features.
+def _num_dims(num_features: int) -> int:
+    """D from the width D(D+3)/2 + 1 of the moment features."""
+    d = int(round((math.sqrt(8 * num_features + 1) - 3) / 2))
+    assert d * (d + 3) // 2 + 1 == num_features
+    return d
 
-    ``resp[K, N] @ feats[N, P + D]`` gives every component's weighted first and
-    second moments at once, and ``Sigma_k = E_k[x x^T] - mu_k mu_k^T``. That
-    subtraction cancels when a component is tight compared with its distance from
-    the data mean (float32 rounding of ``E_k[x_d^2]`` is about ``eps log2(N)`` of it).
-    A component where some variance is below ``1e-4 E_k[x_d^2]``, or whose factor is
-    not positive definite (e.g. a few points in many dims), gets its covariance
-    recomputed exactly in the centred form ``sum_n r_nk (x_n - mu_k)(x_n - mu_k)^T``;
-    the cost is one pass over the data per such component, none for the others.
 
-    Args:
-        feats: ``[N, P + D]`` from ``_moment_features(x)``.
-        x: ``[N, D]`` the (centred) data, for the exact recomputation.
-        resp: ``[K, N]`` weighted responsibilities.
+def _moments(feats: jax.Array, resp: jax.Array, reg_covar, covariance_type: str):
+    """Mixture parameters from one GEMM of the responsibilities with moment features.
+
+    ``sum_c resp[c] @ feats[c]`` (``[C, K, L] x [C, L, P + D + 1]``) gives each
+    component's ``sum_n r_nk x_n x_n^T``, ``sum_n r_nk x_n`` and ``N_k``, so
+    ``mu_k = s_k / N_k`` and ``Sigma_k = S_k / N_k - mu_k mu_k^T + reg_covar I``.
+
+    Returns:
+        (``GMM`` with the new parameters, ``bad[K]``): ``bad`` marks components where
+        that subtraction is not to be trusted in float32 -- a variance below
+        ``1e-4 E_k[x_d^2]`` (a tight component far from the data mean: rounding of
+        ``E_k[x_d^2]`` is about ``eps log2(N)`` of it) or a factor that is not
+        positive definite (e.g. a few points in many dims).
     """
-    k, d = resp.shape[0], x.shape[1]
+    k = resp.shape[1]
+    d = _num_dims(feats.shape[-1])
     p = d * (d + 1) // 2
-    stats = resp @ feats  # [K, P + D]
-    nk = jnp.sum(resp, axis=1) + _NK_FLOOR
-    means = stats[:, p:] / nk[:, None]
+    # Full float32 products: on GPUs the default precision of a float32 GEMM is TF32
+    # (10-bit mantissa), far too coarse for second moments.
+    stats = jax.lax.dot_general(resp, feats, (((2,), (1,)), ((0,), (0,))),
+                                precision=jax.lax.Precision.HIGHEST)  # [C, K, F]
+    stats = jnp.sum(stats, axis=0)  # [K, F]
+    nk = stats[:, -1] + _NK_FLOOR
+    means = stats[:, p:p + d] / nk[:, None]
     i, j = np.triu_indices(d)
     second = jnp.zeros((k, d, d), feats.dtype).at[:, i, j].set(stats[:, :p] / nk[:, None])
     second = second + jnp.swapaxes(jnp.triu(second, 1), 1, 2)
-    eye = jnp.eye(d, dtype=feats.dtype)
-    diag_only = covariance_type == "diag"
-
-    def finish(c):  # [D, D] -> regularised (diagonal) covariance
-        return (c * eye if diag_only else c) + reg_covar * eye
-
-    cov = jax.vmap(finish)(second - means[:, :, None] * means[:, None, :])
+    cov = _regularise(second - means[:, :, None] * means[:, None, :], reg_covar,
+                      covariance_type)
+    chol, prec = _factor(cov)
     var = jnp.diagonal(cov, axis1=1, axis2=2)
-    chol_ok = jnp.all(jnp.isfinite(jnp.linalg.cholesky(cov)), axis=(1, 2))
+    chol_ok = jnp.all(jnp.isfinite(chol), axis=(1, 2))
     bad = jnp.any(var < 1e-4 * jnp.diagonal(second, axis1=1, axis2=2), axis=1) | ~chol_ok
+    return _params(nk, means, cov, prec, covariance_type), bad, nk
 
-    def exact(c):
-        diff = x - means[c]
-        return finish(((diff * resp[c][:, None]).T @ diff) / nk[c])
 
-    cov = jax.lax.map(lambda c: jax.lax.cond(bad[c], exact, lambda _: cov[c], c), jnp.arange(k))
+def _params(nk, means, cov, prec, covariance_type: str) -> GMM:
+    zero = jnp.zeros((), means.dtype)
     return GMM(weights=nk / jnp.sum(nk), means=means, covariances=cov,
-               precisions_cholesky=precision_cholesky(cov),
-               log_likelihood=jnp.zeros((), feats.dtype), n_iter=jnp.zeros((), jnp.int32),
-               converged=jnp.zeros((), bool), covariance_type=covariance_type)
+               precisions_cholesky=prec, log_likelihood=zero,
+               n_iter=jnp.zeros((), jnp.int32), converged=jnp.zeros((), bool),
+               covariance_type=covariance_type)
 
 
-@functools.partial(jax.jit, static_argnames=("k", "covariance_type", "max_iter", "init"))
+def _centred_covariances(xt: jax.Array, resp: jax.Array, means: jax.Array, nk: jax.Array):
+    """``[K, D, D]`` ``sum_n r_nk (x_n - mu_k)(x_n - mu_k)^T / N_k``, exact in float32.
+
+    Materialises ``[C, K, D, L]`` differences, so it is kept for the initialisation
+    and for components that ``_moments`` marks as bad.
+    """
+    diff = xt[:, None, :, :] - means[None, :, :, None]  # [C, K, D, L]
+    cov = jnp.einsum("ckdl,ckel->kde", diff * resp[:, :, None, :], diff,
+                     precision=jax.lax.Precision.HIGHEST)
+    return cov / nk[:, None, None]
+
+
+def _m_step_centred(xt, resp, reg_covar, covariance_type: str) -> GMM:
+    """Parameters from the exact centred form (initialisation and large D)."""
+    nk = jnp.sum(jnp.sum(resp, axis=2), axis=0) + _NK_FLOOR  # [K]
+    means = jnp.einsum("ckl,cdl->kd", resp, xt, precision=jax.lax.Precision.HIGHEST) \
+        / nk[:, None]
+    cov = _regularise(_centred_covariances(xt, resp, means, nk), reg_covar, covariance_type)
+    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))  # keep exactly symmetric
+    _, prec = _factor(cov)
+    return _params(nk, means, cov, prec, covariance_type)
+
+
+def _cond_any(pred, true_fun, false_fun, *operands):
+    """``lax.cond(pred, true_fun, false_fun, *operands)`` that stays a branch under vmap.
+
+    ``jax.vmap`` turns a ``lax.cond`` with a batched predicate into a ``select``
+    that runs both branches for every member. Here a batch runs ``true_fun``
+    (for all members, keeping its result only where ``pred`` holds) if any member
+    needs it, and skips it otherwise: the rare, expensive branch stays rare.
+    """
+    @jax.custom_batching.custom_vmap
+    def branch(pred, *ops):
+        return jax.lax.cond(pred, true_fun, false_fun, *ops)
+
+    @branch.def_vmap
+    def _rule(axis_size, in_batched, pred, *ops):
+        pred_b, *ops_b = in_batched
+        if not pred_b:
+            pred = jnp.broadcast_to(pred, (axis_size,))
+        ops = [jax.tree_util.tree_map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), o, ob)
+            for o, ob in zip(ops, ops_b)]
+
+        def run_true(*ops):
+            t = jax.vmap(true_fun)(*ops)
+            f = jax.vmap(false_fun)(*ops)
+            return jax.tree_util.tree_map(
+                lambda a, b: jnp.where(pred.reshape((axis_size,) + (1,) * (a.ndim - 1)), a, b),
+                t, f)
+
+        out = jax.lax.cond(jnp.any(pred), run_true, jax.vmap(false_fun), *ops)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return branch(pred, *operands)
+
+
+def _m_step(xt, feats, resp, reg_covar, covariance_type: str, safe: bool):
+    """M-step: moments (small D) or centred (large D); with ``safe`` the components
+    that ``_moments`` marks bad get their covariance in the exact centred form.
+
+    Returns:
+        (``GMM``, ``any_bad[]``: whether the moment form was untrustworthy anywhere).
+    """
+    if feats is None:
+        return _m_step_centred(xt, resp, reg_covar, covariance_type), jnp.zeros((), bool)
+    gmm, bad, nk = _moments(feats, resp, reg_covar, covariance_type)
+    if not safe:
+        return gmm, jnp.any(bad)
+
+    def fix(gmm, bad, nk, xt, resp, reg_covar):
+        exact = _regularise(_centred_covariances(xt, resp, gmm.means, nk), reg_covar,
+                            covariance_type)
+        cov = jnp.where(bad[:, None, None], exact, gmm.covariances)
+        cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+        return gmm.replace(covariances=cov, precisions_cholesky=_factor(cov)[1])
+
+    gmm = _cond_any(jnp.any(bad), fix, lambda gmm, *_: gmm, gmm, bad, nk, xt, resp, reg_covar)
+    return gmm, jnp.any(bad)
+
+
+# --- the loop -------------------------------------------------------------------------
+
+def _iterate(step, state, max_iter: int, block: int, fixed: bool):
+    """Runs ``step`` on ``state = (gmm, ll_prev, n_iter, converged, flag)``.
+
+    ``fixed`` (``tol == 0``): a ``fori_loop`` with a static trip count, which XLA runs
+    without reading a predicate back each iteration. Otherwise a ``while_loop`` over
+    blocks of ``block`` iterations: on a GPU each while-loop step copies its
+    predicate to the host, so checking convergence every ``block`` iterations saves
+    that synchronisation; iterations after convergence inside a block leave the
+    state unchanged, so the result is the same as stopping at once.
+    """
+    if fixed:
+        return jax.lax.fori_loop(0, max_iter, lambda _, s: step(s), state)
+
+    def running(s):
+        return (s[2] < max_iter) & ~s[3]
+
+    def guarded(_, s):
+        new = step(s)
+        keep = running(s)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, s)
+
+    body = step if block == 1 else (lambda s: jax.lax.fori_loop(0, block, guarded, s))
+    return jax.lax.while_loop(running, body, state)
+
+
+@functools.partial(jax.jit, static_argnames=("k", "covariance_type", "max_iter", "init",
+                                             "fixed", "block", "estep"))
 def _fit(x, w, key, tol, reg_covar, *, k: int, covariance_type: str, max_iter: int,
-         init: str) -> GMM:
+         init: str, fixed: bool = False, block: int = 1, estep: str = "auto") -> GMM:
+    n, d = x.shape
+    if estep != "auto" and estep not in _ESTEPS:
+        raise ValueError(f"estep must be 'auto' or one of {_ESTEPS}, got {estep!r}")
     # EM runs on data shifted by their weighted mean: a translation leaves the fit
     # unchanged and keeps the float32 moments small.
     shift = jnp.sum(w[:, None] * x, axis=0) / jnp.sum(w)
     xc = x - shift
-    xt = xc.T  # [D, N]: the unrolled E-step works on rows of length N
-    use_moments = x.shape[1] <= _MAX_MOMENT_DIMS
-    feats = _moment_features(xc) if use_moments else None  # fixed for the whole fit
+    small = d <= _MAX_SMALL_DIMS
+    if estep == "auto":
+        estep = "gemm" if not small else "rows" if block == 1 else "planes"
+    c, length = _chunking(n)
+    xt = _to_planes(xc, c, length)  # [C, D, L]
+    wt = _to_planes(w, c, length)  # [C, L], zero on the padding
+    feats = _moment_features(xt) if small else None  # [C, L, F], fixed for the whole fit
     if init == "kmeans++":
         resp0 = _kmeans_pp_resp(key, xc, w, k)
     else:
-        resp0 = jax.random.uniform(key, (x.shape[0], k), x.dtype)
+        resp0 = jax.random.uniform(key, (n, k), x.dtype)
         resp0 = resp0 / jnp.sum(resp0, axis=1, keepdims=True)
-    gmm0 = _m_step(xc, resp0 * w[:, None], reg_covar, covariance_type)
-    neg_inf = jnp.full((), -jnp.inf, x.dtype)
+    resp0 = _to_planes(resp0 * w[:, None], c, length)  # [C, K, L]
+    gmm0 = _m_step_centred(xt, resp0, reg_covar, covariance_type)
 
-    def cond(state):
-        _, _, n_iter, converged = state
-        return (n_iter < max_iter) & ~converged
+    data = (xt, wt, feats, tol, reg_covar)
 
-    def body(state):
-        gmm, ll_prev, n_iter, _ = state
-        ll, resp = _e_step(gmm, xc, xt, w)
-        gmm = (_m_step_moments(feats, xc, resp, reg_covar, covariance_type) if use_moments
-               else _m_step(xc, resp.T, reg_covar, covariance_type))
+    def step(safe, data, state):
+        xt, wt, feats, tol, reg_covar = data
+        gmm, ll_prev, n_iter, _, flag = state
+        ll, resp = _e_step(gmm, xt, wt, estep)
+        gmm, any_bad = _m_step(xt, feats, resp, reg_covar, covariance_type, safe)
         # As scikit-learn: stop when the mean log-likelihood changes by less than
         # tol; tol = 0 never stops early, so exactly max_iter iterations run.
-        return gmm, ll, n_iter + 1, jnp.abs(ll - ll_prev) < tol
+        return gmm, ll, n_iter + 1, jnp.abs(ll - ll_prev) < tol, flag | any_bad
 
-    init_state = (gmm0, neg_inf, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    gmm, _, n_iter, converged = jax.lax.while_loop(cond, body, init_state)
-    final_ll, _ = _e_step(gmm, xc, xt, w)
+    def run(safe, data, state):
+        return _iterate(functools.partial(step, safe, data), state, max_iter, block, fixed)
+
+    false = jnp.zeros((), bool)
+    state0 = (gmm0, jnp.full((), -jnp.inf, x.dtype), jnp.zeros((), jnp.int32), false, false)
+    # Optimistic: iterate with the moment form alone (no branch per iteration, so no
+    # host synchronisation on a GPU); if any iteration flagged a component whose
+    # moments cannot be trusted, rerun the fit with the exact centred covariance for
+    # such components (rare: a component ~100 standard deviations from the data mean).
+    state = run(False, data, state0)
+    if feats is not None:
+        state = _cond_any(state[4], lambda data, s0, s: run(True, data, s0),
+                          lambda data, s0, s: s, data, state0, state)
+    gmm, _, n_iter, converged, _ = state
+    final_ll, _ = _e_step(gmm, xt, wt, estep)
     return gmm.replace(means=gmm.means + shift, log_likelihood=final_ll, n_iter=n_iter,
                        converged=converged)
 
@@ -324,7 +542,19 @@ def fit_gmm(x, num_components: int, *, key, covariance_type: str = "full",
         if is_concrete(value) and not (np.ndim(value) == 0 and math.isfinite(float(value))
                                        and float(value) >= 0):
             raise ValueError(f"{name} must be a finite scalar >= 0, got {value!r}")
+    fixed = is_concrete(tol) and np.ndim(tol) == 0 and float(tol) == 0.0
     tol = jnp.asarray(tol, x.dtype)
     reg_covar = jnp.asarray(reg_covar, x.dtype)
     return _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
-                max_iter=max_iter, init=init)
+                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x))
+
+
+# Iterations between convergence checks on accelerators (see ``_iterate``); on a CPU
+# a check costs nothing, and every extra iteration after convergence would.
+_ACCELERATOR_BLOCK = 4
+
+
+def _block_size(x) -> int:
+    platform = (next(iter(x.devices())).platform if is_concrete(x) and hasattr(x, "devices")
+                else jax.default_backend())
+    return 1 if platform == "cpu" else _ACCELERATOR_BLOCK
