@@ -16,6 +16,10 @@ paths run the points:
   ``ivadjax train CONFIG --gin-param ... --out DIR/point_NNN`` runs, in a worker
   process (``concurrent.futures`` with the spawn context) or a Ray task.
 
+A patrol config (``train.experiment = 'patrol'``) takes the process path with a cache
+shared by its points (``DIR/cache``: rendered patrols and backbone features) and the
+patrol study's result columns (``ivadjax.pipeline._patrol.SWEEP_COLUMNS``).
+
 Outputs (``write_results``): ``results.csv``, ``results.md``, ``plots/<param>.png``,
 ``sweep.json`` and one folder per point, ``point_NNN/``.
 """
@@ -67,14 +71,17 @@ class SweepResult(NamedTuple):
         out_dir: the sweep folder.
         path: ``"vmapped"`` or ``"process"``.
         points: the points, ``{param: value}`` each, in ``point_NNN`` order.
-        rows: per point, its parameters, ``point`` and the ``RESULT_COLUMNS``
+        rows: per point, its parameters, ``point`` and the result ``columns``
             (``error`` set where a point failed).
+        columns: the result columns: ``RESULT_COLUMNS`` (the gate's), or those of the
+            experiment kind (a patrol config: ``ivadjax.pipeline._patrol.SWEEP_COLUMNS``).
     """
 
     out_dir: str
     path: str
     points: list
     rows: list
+    columns: tuple = RESULT_COLUMNS
 
 
 def parse_grid(specs: Sequence[str]) -> dict:
@@ -172,7 +179,7 @@ def _check_vmapped_values(grid: Mapping) -> None:
                     raise ValueError(f"--grid {param}: seeds must be integers >= 0, got {v!r}")
                 continue
             kw = dict(learning_rate=1e-2, weight_decay=0.0, init_alpha=1.0, early_weight=1.0,
-                      pos_weight=1.0)
+                      pos_weight=1.0, pre_onset_weight=1.0)
             kw[name] = v
             try:
                 _point_values(**kw)
@@ -300,11 +307,14 @@ def evaluate_gate(prepared, gate) -> dict:
             "test": {m: _summary(test[m]) for m in ("gate", "wta")}}
 
 
-def _row(i: int, pt: Mapping, res: Optional[Mapping], error: Optional[str] = None) -> dict:
+def _row(i: int, pt: Mapping, res: Optional[Mapping], error: Optional[str] = None,
+         columns: Sequence[str] = RESULT_COLUMNS) -> dict:
     row = {"point": f"point_{i:03d}", **pt}
-    for col in RESULT_COLUMNS:
+    for col in columns:
         row[col] = None
-    if res is not None:
+    if res is not None and "row" in res:  # an experiment kind with columns of its own
+        row.update({c: res["row"].get(c) for c in columns})
+    elif res is not None:
         for m in ("gate", "wta"):
             for k in ("f1", "f1_at_50", "event_delay", "early_false_alarms"):
                 row[f"{m}_{k}"] = res["test"][m][k]
@@ -340,22 +350,47 @@ def _run_vmapped(files, bindings, points, out_dir, log) -> list:
     return rows
 
 
-def _train_point(files: Sequence[str], bindings: Sequence[str], out_dir: str) -> dict:
+def _experiment_kind() -> str:
+    """``train.experiment`` of the parsed config (``'moe'``, ``'patrol'``...)."""
+    from ivadjax import _config
+
+    return _config._train_settings()
+
+
+def _train_point(files: Sequence[str], bindings: Sequence[str], out_dir: str,
+                 cache_dir: Optional[str] = None) -> dict:
     """One process-path point: ``ivadjax train`` semantics into ``out_dir``.
+
+    ``cache_dir`` (patrol configs): where the points share their rendered patrols and
+    backbone features (``run_patrol_study(cache_dir=...)``), unless the config binds
+    ``run_patrol_study.cache_dir`` itself.
 
     Returns ``{"result": {...}}`` or ``{"error": "one line"}`` (never raises, so that a
     failing point does not stop the others).
     """
     try:
+        import gin
+
         from ivadjax import _config
 
         _parse(files, bindings)
         lines: list = []
-        metrics = _config.experiment(out_dir, log=lines.append)
+        kind = _experiment_kind()
+        extra = {}
+        if kind == "patrol" and cache_dir is not None:
+            try:
+                gin.query_parameter("run_patrol_study.cache_dir")
+            except ValueError:  # not bound: the sweep's cache
+                extra["cache_dir"] = cache_dir
+        metrics = _config.experiment(out_dir, log=lines.append, **extra)
         with open(os.path.join(out_dir, "operative_config.gin"), "w") as f:
             f.write(_config.operative_config())
         with open(os.path.join(out_dir, "log.txt"), "w") as f:
             f.write("\n".join(str(x) for x in lines) + "\n")
+        if kind == "patrol":
+            from ivadjax.pipeline._patrol import sweep_row
+
+            return {"result": {"row": sweep_row(metrics)}}
         sel = metrics.get("gate", {}).get("selection", {})
         crit = [c["criterion"] for c in sel.get("candidates", [])
                 if c.get("params") == sel.get("chosen")]
@@ -411,18 +446,20 @@ def _ray_pool(tasks, workers, address):
             ray.shutdown()
 
 
-def _run_processes(files, bindings, points, out_dir, backend, workers, address, log) -> list:
+def _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
+                   cache_dir=None, columns=RESULT_COLUMNS) -> list:
     from tqdm.auto import tqdm
 
     tasks = [(list(files), [*bindings, *(binding(p, v) for p, v in pt.items())],
-              os.path.join(out_dir, f"point_{i:03d}")) for i, pt in enumerate(points)]
+              os.path.join(out_dir, f"point_{i:03d}"), cache_dir)
+             for i, pt in enumerate(points)]
     log(f"running {len(points)} points as separate processes ({backend}, {workers} workers)")
     pool = (_local_pool(tasks, workers) if backend == "local"
             else _ray_pool(tasks, workers, address))
     rows = [None] * len(points)
     with tqdm(total=len(points), desc="points", unit="point") as bar:
         for i, out in pool:
-            rows[i] = _row(i, points[i], out.get("result"), out.get("error"))
+            rows[i] = _row(i, points[i], out.get("result"), out.get("error"), columns)
             if out.get("error"):
                 log(f"point_{i:03d} failed: {out['error']}")
             bar.update(1)
@@ -488,16 +525,28 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
                          f"gate parameters: {', '.join(VMAPPED[:-1])}); "
                          "use run_experiment.seed beside parameters that change the data")
     _check_bindings(files, bindings, grid, points)
+    patrol = _experiment_kind() == "patrol"
+    if patrol and vmapped:
+        raise ValueError(f"--grid {next(iter(grid))}: the config runs the patrol study "
+                         "(train.experiment = 'patrol'), which trains no gate; sweep "
+                         "run_patrol_study.* parameters (docs/patrol.md)")
     if backend == "ray" and not vmapped:
         _import_ray()
     out_dir = _prepare_out(out_dir, overwrite)
     workers = min(len(points), workers or os.cpu_count() or 1)
+    columns = RESULT_COLUMNS
     if vmapped:
         rows = _run_vmapped(files, bindings, points, out_dir, log)
     else:
-        rows = _run_processes(files, bindings, points, out_dir, backend, workers, address, log)
+        cache_dir = None
+        if patrol:  # the points share rendered patrols and backbone features
+            from ivadjax.pipeline._patrol import SWEEP_COLUMNS
+
+            cache_dir, columns = os.path.join(out_dir, "cache"), SWEEP_COLUMNS
+        rows = _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
+                              cache_dir=cache_dir, columns=columns)
     result = SweepResult(out_dir=out_dir, path="vmapped" if vmapped else "process",
-                         points=points, rows=rows)
+                         points=points, rows=rows, columns=columns)
     write_results(out_dir, grid, result, files=files, bindings=bindings)
     return result
 
@@ -516,7 +565,7 @@ def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
     from ivadjax.pipeline._runs import write_json
 
     params = list(grid)
-    cols = ["point", *params, *RESULT_COLUMNS, "error"]
+    cols = ["point", *params, *result.columns, "error"]
     with open(os.path.join(out_dir, "results.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
@@ -533,18 +582,26 @@ def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
     with open(os.path.join(out_dir, "results.md"), "w") as f:
         f.write(text)
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
+    series = ylabel = None
+    if tuple(result.columns) != tuple(RESULT_COLUMNS):  # the patrol study's columns
+        from ivadjax.pipeline._patrol import SWEEP_PLOT
+
+        series, ylabel = SWEEP_PLOT, "test metric (setting selected on validation)"
     for p in params:
         _plot_param(os.path.join(out_dir, "plots", f"{p.replace('/', '_')}.png"), p,
-                    result.rows)
+                    result.rows, series=series, ylabel=ylabel)
     write_json(os.path.join(out_dir, "sweep.json"),
                {"path": result.path, "grid": {k: list(v) for k, v in grid.items()},
+                "columns": list(result.columns),
                 "points": result.points, "files": [os.path.basename(f) for f in files],
                 "bindings": list(bindings)})
 
 
-def _plot_param(path: str, param: str, rows: Sequence[Mapping]) -> None:
-    """Test F1 and F1@50 of the gate (and winner-takes-all's F1) against ``param``;
-    a marker per point, a line through the mean per value."""
+def _plot_param(path: str, param: str, rows: Sequence[Mapping], *, series=None,
+                ylabel: Optional[str] = None) -> None:
+    """Test F1 and F1@50 of the gate (and winner-takes-all's F1) against ``param``,
+    or the ``series`` given (``(column, legend, style)`` each); a marker per point, a
+    line through the mean per value."""
     from ivadjax.pipeline._report import _figure
 
     values = list(dict.fromkeys(repr(r[param]) for r in rows))
@@ -560,8 +617,9 @@ def _plot_param(path: str, param: str, rows: Sequence[Mapping]) -> None:
         key = lambda r: repr(r[param])  # noqa: E731
     fig = _figure((5.5, 4.0))
     ax = fig.subplots()
-    for col, label, style in (("gate_f1", "gate F1", "-o"), ("gate_f1_at_50", "gate F1@50", "-s"),
-                              ("wta_f1", "wta F1", "--^")):
+    series = series or (("gate_f1", "gate F1", "-o"), ("gate_f1_at_50", "gate F1@50", "-s"),
+                        ("wta_f1", "wta F1", "--^"))
+    for col, label, style in series:
         pts = [(pos[key(r)], r[col]) for r in rows if r[col] is not None]
         if not pts:
             continue
@@ -575,7 +633,7 @@ def _plot_param(path: str, param: str, rows: Sequence[Mapping]) -> None:
     if not numeric:
         ax.set_xticks(range(len(values)), values, rotation=20, fontsize=8)
     ax.set_xlabel(param)
-    ax.set_ylabel("test metric (causal filter)")
+    ax.set_ylabel(ylabel or "test metric (causal filter)")
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)

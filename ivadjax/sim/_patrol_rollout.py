@@ -28,6 +28,7 @@ from __future__ import annotations
 import atexit
 import functools
 import math
+import os
 from typing import Optional, Sequence
 
 import jax
@@ -35,7 +36,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from ivadjax._checks import check_choice, check_key, check_positive_int, check_range
+from ivadjax._checks import check_choice, check_int, check_key, check_positive_int, check_range
 from ivadjax._types import Episodes
 from ivadjax.sim import _patrol as P
 from ivadjax.sim._model import model_path
@@ -92,9 +93,12 @@ def route_poses(task: Task, ep: dict) -> np.ndarray:
     of the route's length), ``ep["lateral"]`` metres left of the route, with a yaw
     wobble ``wobble[0] sin(2 pi (2 t / T) + wobble[1])``.
     """
+    return _route_poses(task.num_frames, ep)
+
+
+def _route_poses(T: int, ep: dict) -> np.ndarray:
     route = P.ROUTES[int(ep["route"])]
     total = float(np.sum(np.linalg.norm(np.diff(route, axis=0), axis=1)))
-    T = task.num_frames
     frac = (np.arange(T) + 1) / T
     s = total * (float(ep["start"]) + (float(ep["end"]) - float(ep["start"])) * frac)
     xy, tangent = _route_point(route, s)
@@ -279,17 +283,25 @@ def render_patrol(task: Task, ep: dict, hz: dict, kind: int, *, camera: str = "r
     Returns:
         ``(rgb [Tf, H, W, 3] uint8, seg [Tf, H, W] uint8 or None)``.
     """
-    sc = _scene(task.spec.xml, task.image_size)
+    return _render_frames(task.spec.xml, task.image_size, task.num_frames, task.frame_every, ep, hz,
+                          kind, camera=camera, segmentation=segmentation, poses=poses)
+
+
+def _render_frames(xml: str, size: int, num_frames: int, frame_every: int, ep: dict, hz: dict,
+                   kind: int, *, camera: str = "robot", segmentation: bool = True,
+                   poses: Optional[np.ndarray] = None):
+    """:func:`render_patrol` from plain values (what a worker process receives)."""
+    sc = _scene(xml, size)
     sc.reset()
     _apply_scene(sc, ep)
     name = P.HAZARDS[kind - 1] if kind > 0 else None
     if name is not None:
         _apply_hazard(sc, name, ep, hz)
-    T = task.num_frames
-    frame_index = np.arange(task.frame_every - 1, T, task.frame_every)
+    T = num_frames
+    frame_index = np.arange(frame_every - 1, T, frame_every)
     if poses is None:
-        poses = route_poses(task, ep)[frame_index]
-    H = W = task.image_size
+        poses = _route_poses(num_frames, ep)[frame_index]
+    H = W = size
     rgb = np.empty((len(poses), H, W, 3), np.uint8)
     seg = np.empty((len(poses), H, W), np.uint8) if segmentation else None
     ids = np.empty((H, W, 2), np.int32)
@@ -356,6 +368,75 @@ def _sample_fn(task: Task):
     return jax.jit(jax.vmap(one))
 
 
+#: Patrols drawn per call of the compiled sampler: one compiled shape per task, whatever
+#: the number of patrols (each patrol's draw depends on its own keys only).
+_SAMPLE_CHUNK = 16
+
+
+def _sample(task: Task, ep_keys, an_keys, kinds):
+    """``_sample_fn(task)`` over ``[B]`` keys in chunks of ``_SAMPLE_CHUNK`` (the last
+    padded), as numpy dicts ``[B, ...]``."""
+    B = kinds.shape[0]
+    fn = _sample_fn(task)
+    parts = []
+    for i in range(0, B, _SAMPLE_CHUNK):
+        idx = jnp.minimum(jnp.arange(i, i + _SAMPLE_CHUNK), B - 1)  # pad with the last patrol
+        eps, hzs = fn(ep_keys[idx], an_keys[idx], kinds[idx])
+        n = min(_SAMPLE_CHUNK, B - i)
+        parts.append(jax.tree_util.tree_map(lambda v: np.asarray(v)[:n], (eps, hzs)))
+    return jax.tree_util.tree_map(lambda *vs: np.concatenate(vs), *parts)
+
+
+def _render_job(job):
+    xml, size, T, every, ep, hz, kind, poses = job
+    return _render_frames(xml, size, T, every, ep, hz, kind, poses=poses)
+
+
+#: Worker pools by size, kept for the process's life: a study renders four splits, and
+#: a worker keeps its MuJoCo scenes between them.
+_POOLS: dict = {}
+
+
+def _worker_pid(_) -> int:
+    return os.getpid()
+
+
+def _pool(workers: int):
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    if workers not in _POOLS:
+        # The workers render with MuJoCo and never need jax's accelerator: keep their jax
+        # on the CPU, so that a GPU run does not start one CUDA client (and its memory
+        # pool) per worker. Spawned processes copy the environment when they start.
+        saved = {k: os.environ.get(k) for k in ("JAX_PLATFORMS", "XLA_PYTHON_CLIENT_PREALLOCATE")}
+        os.environ.update(JAX_PLATFORMS="cpu", XLA_PYTHON_CLIENT_PREALLOCATE="false")
+        try:
+            pool = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+            list(pool.map(_worker_pid, range(workers)))  # start them all now, with this environment
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        _POOLS[workers] = pool
+        atexit.register(pool.shutdown)
+    return _POOLS[workers]
+
+
+def _render_all(jobs, workers: int):
+    """Rendered ``(rgb, seg)`` per job, in order: here, or in ``workers`` processes
+    (spawned: a forked process would share this one's GL and jax threads)."""
+    import multiprocessing as mp
+
+    # A worker process of a pool (an ``ivadjax sweep`` point) renders itself: pools nested
+    # in pool workers have hung here.
+    if workers <= 1 or mp.parent_process() is not None:
+        return map(_render_job, jobs)
+    return _pool(workers).map(_render_job, jobs, chunksize=max(1, len(jobs) // (4 * workers)))
+
+
 def _check_patrol(task) -> Task:
     if not isinstance(task, Task):
         raise ValueError(f"task must be a Task from make_task, got {type(task).__name__}")
@@ -372,6 +453,7 @@ def patrol_rollout(
     anomalies: Optional[Sequence[str]] = None,
     segmentation: bool = True,
     progress: bool = False,
+    workers: int = 1,
 ) -> Episodes:
     """Render ``num_episodes`` labelled patrols of a patrol task.
 
@@ -385,6 +467,11 @@ def patrol_rollout(
             (``"none"`` allowed) split evenly over the patrols; order shuffled.
         segmentation: keep the per-pixel classes (labels need them either way).
         progress: show a progress bar over patrols.
+        workers: processes that render patrols in parallel (1: this process; 0: one per
+            CPU core). Each worker has its own MuJoCo renderer; the frames are the
+            same whatever the number (each patrol is rendered from its own draw).
+            Inside a multiprocessing worker (a sweep's point) rendering stays in that
+            process.
 
     Returns:
         :class:`~ivadjax._types.Episodes` (see the module docstring for the fields).
@@ -394,6 +481,7 @@ def patrol_rollout(
     """
     task = _check_patrol(task)
     num_episodes = check_positive_int("num_episodes", num_episodes)
+    workers = check_int("workers", workers, minimum=0)
     key = jnp.asarray(check_key("key", key))
     check_range("label_tolerance", task.label_tolerance, low=0.0)
     spec = task.spec
@@ -401,24 +489,26 @@ def patrol_rollout(
     kinds = _assign_kinds(task, k_kind, num_episodes, anomalies)
     B, T = num_episodes, task.num_frames
     fold = lambda k: jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(B))
-    eps, hzs = _sample_fn(task)(fold(k_ep), fold(k_an), jnp.asarray(kinds))
-    eps = jax.tree_util.tree_map(np.asarray, eps)
-    hzs = jax.tree_util.tree_map(np.asarray, hzs)
+    eps, hzs = _sample(task, fold(k_ep), fold(k_an), jnp.asarray(kinds))
     frame_index = np.arange(task.frame_every - 1, T, task.frame_every, dtype=np.int32)
     H = task.image_size
     frames = np.empty((B, len(frame_index), H, H, 3), np.uint8)
     seg = np.empty((B, len(frame_index), H, H), np.uint8)
     poses = np.empty((B, T, 3), np.float32)
-    it = range(B)
-    if progress:
-        from tqdm.auto import tqdm
-
-        it = tqdm(it, desc=f"{task.name} (render)", unit="patrol")
-    for b in it:
+    jobs = []
+    for b in range(B):
         ep = {k: v[b] for k, v in eps.items()}
         hz = {k: v[b] for k, v in hzs.items()}
         poses[b] = route_poses(task, ep)
-        frames[b], seg[b] = render_patrol(task, ep, hz, int(kinds[b]), poses=poses[b, frame_index])
+        jobs.append((spec.xml, H, T, task.frame_every, ep, hz, int(kinds[b]), poses[b, frame_index]))
+    workers = min(B, workers or os.cpu_count() or 1)
+    rendered = _render_all(jobs, workers)
+    if progress:
+        from tqdm.auto import tqdm
+
+        rendered = tqdm(rendered, total=B, desc=f"{task.name} (render)", unit="patrol")
+    for b, (rgb, sg) in enumerate(rendered):
+        frames[b], seg[b] = rgb, sg
     visible = frame_labels(seg, min_fraction=MIN_VISIBLE_FRACTION * task.label_tolerance)  # [B, Tf]
     # Hold each camera frame's label over the control frames up to the next camera frame.
     held = np.clip(np.searchsorted(frame_index, np.arange(T), side="right") - 1, 0, None)
