@@ -8,10 +8,13 @@ the jax figure includes `block_until_ready` and host transfer of the results.
     python benchmarks/deploy.py
     python benchmarks/deploy.py --repeats 500
 
-With ``--fused RUN`` (a run folder), the run's fused detector instead: per-frame latency of
-``ivadjax.deploy.FusedRuntime.step`` (numpy; the backbone in ONNX Runtime) at a frame
-without a camera image (GMR + held visual results + gate + filter) and at a camera frame
-(also the backbone, the k-NN search and the stage CNN), against the jax path: the jitted
+With ``--fused RUN`` (a run folder), the run's fused detector instead (exported as an
+ONNX folder): per-frame latency of ``ivadjax.deploy.FusedRuntime.step`` with its numpy
+scoring and with the per-frame graph ``step.onnx`` in ONNX Runtime (the backbone in
+ONNX Runtime in both), at a frame without a camera image (GMR + held visual results +
+gate + filter) and at a camera frame (also the backbone, the k-NN search and the stage
+CNN), the camera frame's breakdown (backbone, k-NN search, stage CNN, and the earlier
+float64 search for comparison), against the jax path: the jitted
 pieces one frame at a time (``gmm.skill_gmr_detect_all`` on one frame,
 ``backbone.extract``, ``knn.make_stream_scorer``, ``moe.gate_stream_step``) and
 ``pipeline.score_run`` on a whole episode, divided by its frames.
@@ -66,19 +69,36 @@ def fused(run_dir, repeats):
                                   {"bench": 1}, render=frames, progress=False)["bench"]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        rt = deploy.load(export.export_detector(run, os.path.join(tmp, "f"),
-                                                format="onnx" if visual else "npz"))
+        path = export.export_detector(run, os.path.join(tmp, "f"), format="onnx")
+        rt = deploy.load(path, backend="numpy")
+        rt_onnx = deploy.load(path)  # the per-frame graph step.onnx in ONNX Runtime
         f0, s0, p0 = np.asarray(ep.features[0, 10]), int(ep.skill[0, 10]), float(ep.phase[0, 10])
         img = np.asarray(ep.frames[0, 2]) if frames else None
-        rt.reset()
-        rows.append(("runtime step, no image", median_time(lambda: rt.step(f0, None, s0, p0),
-                                                         repeats)))
-        if frames:
-            rows.append(("runtime step, camera frame",
-                         median_time(lambda: rt.step(f0, img, s0, p0), repeats)))
+        for r, name in ((rt, "numpy"), (rt_onnx, "ONNX step graph")):
+            r.reset()
+            rows.append((f"runtime ({name}) step, no image",
+                         median_time(lambda: r.step(f0, None, s0, p0), repeats)))
+            if frames:
+                rows.append((f"runtime ({name}) step, camera frame",
+                             median_time(lambda: r.step(f0, img, s0, p0), repeats)))
         if visual:
+            from ivadjax.deploy._fused import two_stage_score
+
             rows.append(("  of which backbone (ONNX Runtime)",
-                         median_time(lambda: rt.backbone_features(img), repeats)))
+                         median_time(lambda: rt._backbone(img), repeats)))
+            pt, gt = rt._backbone(img)
+            rows.append(("  of which k-NN search (numpy, prepared bank)",
+                         median_time(lambda: rt._knn_search.score(pt, gt), repeats)))
+            v = rt.config["visual_knn"]
+            bp = np.asarray(rt._arrays["knn_patches"], np.float64)
+            bg = np.asarray(rt._arrays["knn_globals"], np.float64)
+            rows.append(("  (before: float64 search, gather per call)", median_time(
+                lambda: two_stage_score(bp, bg, pt.astype(np.float64), gt.astype(np.float64),
+                                        k=v["k"], top_images=v["top_images"],
+                                        refine=v["refine"], grid=tuple(v["grid"])), repeats)))
+        if "stage_classifier" in run.experts:
+            rows.append(("  of which stage CNN (numpy)",
+                         median_time(lambda: rt._stage_net(img, s0), repeats)))
         one = pipeline.take_episodes(ep, [0]).replace(
             features=np.asarray(ep.features)[:, 10:11], phase=np.asarray(ep.phase)[:, 10:11],
             skill=np.asarray(ep.skill)[:, 10:11], label=np.asarray(ep.label)[:, 10:11])

@@ -2,15 +2,14 @@
 
 One frame is: the GMR expert of the current skill on the proprioceptive features,
 the visual k-NN expert (MobileNetV2 features at 224x224 from the camera frame, then
-the single-frame two-stage search against a memory bank), and the causal gate's online
-step (``ivadjax.moe.gate_stream_step``, over the last ``receptive_field`` frames of
-expert scores). Each piece is jitted once and timed separately and together (median
-of many calls, after warm-up). ``gate_predict`` on the same window is timed too: it
-checks its inputs on the host, which costs a device synchronisation per call.
-
-The gate reads four experts; the stage classifier's score enters as a constant here
-(the fused figure is GMR + k-NN + gate, as the latency target names it, without the
-stage CNN).
+the single-frame two-stage search against a memory bank), the stage classifier (its CNN on the 64x64 frame), and the causal gate's online step
+(over the last ``receptive_field`` frames of expert scores). Each piece is jitted once
+and timed separately (median of many calls, after warm-up); ``gate_predict`` on the same
+window is timed too (it checks its inputs on the host, a device synchronisation per
+call). The fused figure is the library's one jitted function per frame,
+``ivadjax.export.make_frame_step`` (GMR + k-NN search given the backbone features +
+stage classifier + gate + majority filter, the function the fused ONNX graph is made
+of), at a camera frame and between camera frames, plus the backbone.
 
 The memory bank holds unit random vectors of the real shape (``--bank-images``
 frames x 196 patches x 512 channels, as MobileNetV2 gives); the search cost depends
@@ -106,16 +105,48 @@ def main(argv=None):
     for t in range(rf):
         state, _, _ = moe.gate_stream_step(gate, state, eps[0, t], 0.0, 0)
     zero_phase, zero_skill = jnp.zeros(()), jnp.zeros((), jnp.int32)
-    stage_eps = jnp.zeros((1,))
 
     def gate_call(e_t=jnp.asarray(eps[0, 0])):
         return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
 
+    # The one jitted function per frame, from a fused payload of these parts.
+    from types import SimpleNamespace
+
+    from ivadjax.export import FrameInput, frame_params, make_frame_step
+    from ivadjax.export._fused import fused_payload
+    from ivadjax.pipeline import Context, Run
+
+    names = ("gmr_force", "gmr_distance", "visual_knn", "stage_classifier")
+    net = moe.CausalGateNet(num_experts=4, hidden=gate.hidden, kernel=gate.kernel,
+                            layers=gate.layers)
+    fgate = moe.Gate(params={"net": gate.params["net"], "log_scale": jnp.zeros((4, 8)),
+                             "log_alpha": jnp.zeros((3,))}, expert_names=names, num_skills=4,
+                     hidden=net.hidden, kernel=net.kernel, layers=net.layers,
+                     num_groups=(8, 8, 1, 1), alpha_index=(0, 0, 1, 2))
+    stage = moe.StageExpert(model=moe.stage_classifier_init(jax.random.key(4), 4), image_size=64)
+    vis = moe.VisualKNN(bank=bank, threshold=jnp.float32(0.2), alpha=jnp.float32(2.0))
+    run = Run(path="", manifest={"task": "bench", "window": 5,
+                                 "experts": ["gmr", "visual_knn", "stage_classifier"]},
+              experts={"gmr": model, "visual_knn": vis, "stage_classifier": stage}, gate=fgate,
+              context=Context(task="bench", features={}, backbone=bb), handset=None)
+    manifest, fparams, arrays, _ = fused_payload(run, require_onnx=False)
+    fs = make_frame_step(manifest, arrays)
+    fstep = jax.jit(fs.step)
+    fp = jax.tree.map(jnp.asarray, frame_params(manifest, fparams))
+    fstate = fs.init()
+    pt, gg = bb.extract(image)
+    frame = FrameInput(features=jnp.asarray(x[0]), skill=jnp.int32(1), phase=jnp.float32(0.4),
+                       has_image=jnp.asarray(True), patches=pt.reshape(n_patch, p_dim),
+                       global_features=gg[0], image=image[0].astype(jnp.float32) / 255.0)
+    no_image = frame._replace(has_image=jnp.asarray(False))
+    frame_call = lambda fr: fstep(fstate, fp, fr)[1].prob  # noqa: E731
+    stage_jit = jax.jit(lambda im, sk: moe.stage_classifier_apply(stage.model, im, sk))
+    image01 = image.astype(jnp.float32) / 255.0
+
     def fused():
-        g = gmr_call()
-        v = knn_call()
-        e_t = jnp.concatenate([g, v.reshape(1), stage_eps])  # force, distance, visual, stage
-        return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
+        pt, gg = bb.extract(image)
+        return frame_call(frame._replace(patches=pt.reshape(n_patch, p_dim),
+                                         global_features=gg[0]))
 
     rows = [("GMR expert (per-skill, 1 frame)", median_ms(gmr_call, args.repeats)),
             ("MobileNetV2 features, 224x224", median_ms(extract, args.repeats)),
@@ -124,7 +155,13 @@ def main(argv=None):
             (f"gate online step ({rf}-frame causal window)", median_ms(gate_call, args.repeats)),
             ("gate_predict on the same window (host-checked)",
              median_ms(batch_gate_call, args.repeats)),
-            ("fused: GMR + k-NN + gate (stage expert not included)",
+            ("stage classifier CNN, 64x64 frame", median_ms(lambda: stage_jit(image01, one_skill),
+                                                           args.repeats)),
+            ("one jitted frame function, frame without image",
+             median_ms(lambda: frame_call(no_image), args.repeats)),
+            ("one jitted frame function, camera frame (k-NN + stage + GMR + gate)",
+             median_ms(lambda: frame_call(frame), args.repeats)),
+            ("fused: backbone + one jitted frame function, camera frame",
              median_ms(fused, args.repeats))]
     width = max(len(r[0]) for r in rows)
     print(f"{'stage':<{width}}  median ms")

@@ -118,7 +118,7 @@ def test_onnx_backbone_runtime_matches_score_run(visual_run, tmp_path):
     with pytest.raises(ValueError, match="use format='onnx'"):
         export.export_detector(run, tmp_path / "f.npz")
     path = export.export_detector(run, tmp_path / "fused", format="onnx")
-    assert sorted(os.listdir(path)) == ["backbone.onnx", "detector.npz"]
+    assert sorted(os.listdir(path)) == ["backbone.onnx", "detector.npz", "step.onnx"]
     rt = load(path)
     ep = _episodes(run, 2)
     _compare(rt, run, ep)

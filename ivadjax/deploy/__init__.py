@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 
 from ivadjax.deploy._format import FORMAT_VERSION, FORMATS, FormatError, read_any
-from ivadjax.deploy._fused import FusedRuntime, FusedStep
+from ivadjax.deploy._fused import STEP_GRAPH, FusedRuntime, FusedStep
 from ivadjax.deploy._runtime import (GMRRuntime, OnnxGMRRuntime, RuntimeOutput, SkillGMRRuntime,
                                      confidence)
 
@@ -35,7 +35,10 @@ def load(path, *, format: str | None = None, backend: str = "auto", **overrides)
             folder (``model.onnx`` + ``detector.json``).
         format: ``"ros2" | "json" | "npz" | "onnx"``; default from the path.
         backend: ``"auto"`` (ONNX Runtime for an ONNX folder, numpy otherwise),
-            ``"numpy"`` or ``"onnx"`` (the latter only for an ONNX folder).
+            ``"numpy"`` or ``"onnx"`` (the latter only for an ONNX folder). A fused ONNX
+            export runs its per-frame graph ``step.onnx`` in ONNX Runtime (``"auto"``,
+            ``"onnx"``) or its scoring in numpy (``"numpy"``; the backbone graph runs in
+            ONNX Runtime either way).
         **overrides: operator parameters to set on top of the file's (``thresholds``
             ``[M, K]``, ``alpha``, ``false_alarm_rate``), e.g. from ROS 2 node parameters.
 
@@ -43,7 +46,7 @@ def load(path, *, format: str | None = None, backend: str = "auto", **overrides)
         ``GMRRuntime`` (numpy) or ``OnnxGMRRuntime`` for a GMR detector;
         ``SkillGMRRuntime`` (``score(x_in, x_out, skill)``) for a per-skill one;
         ``FusedRuntime`` (``reset()``, ``step(features_t, image_t, skill_t, phase_t)``)
-        for a run's fused detector.
+        for a run's fused detector (``rt.backend`` says which scoring runs).
 
     Raises:
         FormatError: newer format version, truncated or edited file (content hash
@@ -55,12 +58,15 @@ def load(path, *, format: str | None = None, backend: str = "auto", **overrides)
     doc = read_any(os.fspath(path), format)
     kind = doc["manifest"].get("kind")
     if kind == "fused":
-        if backend not in ("auto", "numpy"):
-            raise ValueError("a fused export runs in numpy (the backbone in ONNX Runtime); "
-                             "use backend='auto'")
+        graphs = doc["onnx_path"] or {}
+        if backend == "onnx" and STEP_GRAPH not in graphs:
+            raise ValueError(f"backend='onnx' needs a fused ONNX export with its per-frame "
+                             f"graph {STEP_GRAPH}.onnx; {path!r} has none (use backend='numpy')")
+        use = "onnx" if backend == "onnx" or (backend == "auto" and STEP_GRAPH in graphs) \
+            else "numpy"
         rt = FusedRuntime(doc["manifest"], doc["parameters"], doc["arrays"],
-                          onnx_paths=doc["onnx_path"] or {}, node_name=doc["node_name"],
-                          source=os.fspath(path))
+                          onnx_paths=graphs, node_name=doc["node_name"],
+                          source=os.fspath(path), backend=use)
         return rt.with_parameters(**overrides) if overrides else rt
     if kind not in ("gmr", "skill_gmr"):
         raise FormatError(f"{path}: unsupported detector kind {kind!r}")

@@ -29,11 +29,16 @@ from ivadjax.deploy._format import FormatError
 from ivadjax.deploy._runtime import RuntimeOutput, _factor, _score_core_full, confidence, fuse
 
 __all__ = ["FusedRuntime", "FusedStep", "gelu", "causal_gate_logits", "stage_logits",
-           "two_stage_score", "box_filter", "unflatten"]
+           "two_stage_score", "box_filter", "box_filter_matrix", "unflatten", "TwoStageSearch",
+           "StageCNN", "STEP_GRAPH"]
 
 # The fused export's operator parameters (not covered by the content hash).
 FUSED_PARAMETERS = ("decision_threshold", "window", "gmr_thresholds", "gmr_thresholds_shape",
-                    "gmr_alpha", "visual_knn_threshold", "visual_knn_alpha")
+                    "gmr_alpha", "visual_knn_threshold", "visual_knn_alpha",
+                    "conformal_gmr_thresholds", "conformal_gmr_thresholds_shape",
+                    "conformal_visual_knn_threshold")
+#: The per-frame scoring graph of a fused ONNX export (``ivadjax.export.FRAME_GRAPH``).
+STEP_GRAPH = "step"
 
 
 class FusedStep(NamedTuple):
@@ -47,6 +52,10 @@ class FusedStep(NamedTuple):
         expert_prob: ``{gate input: calibrated probability p_e}``.
         experts: ``{expert: RuntimeOutput}`` (scalars), each expert's own output.
         parts: ``{gate input: RuntimeOutput}`` (scalars), what the gate read.
+        alarms: ``{expert: bool}``, each expert's own alarm at its conformal threshold
+            (``conformal_gmr_thresholds``, ``conformal_visual_knn_threshold``; the run's
+            thresholds where the export was not calibrated); the stage classifier's is
+            its decision.
     """
 
     decision: bool
@@ -56,6 +65,7 @@ class FusedStep(NamedTuple):
     expert_prob: Mapping[str, float]
     experts: Mapping[str, RuntimeOutput]
     parts: Mapping[str, RuntimeOutput]
+    alarms: Mapping[str, bool] = {}
 
 
 def unflatten(arrays: Mapping[str, np.ndarray], prefix: str) -> dict:
@@ -159,6 +169,62 @@ def two_stage_score(bank_patches, bank_globals, patches, glob, *, k, top_images,
     return m, float(m.max())
 
 
+def box_filter_matrix(n: int, size: int) -> np.ndarray:
+    """``[n, n]``: :func:`box_filter` along one axis as a matrix (the filter is linear
+    and separable: ``box_filter(m, size) == B_h @ m @ B_w.T``)."""
+    if size <= 1:
+        return np.eye(n)
+    before, after = size // 2, size - 1 - size // 2
+    padded = np.pad(np.eye(n), ((before, after), (0, 0)), mode="reflect")  # [n + size - 1, n]
+    return np.stack([padded[i:i + size].sum(axis=0) for i in range(n)]) / float(size)
+
+
+class TwoStageSearch:
+    """:func:`two_stage_score` against one bank, with everything that does not depend on
+    the query prepared once (for a camera stream).
+
+    At construction: the bank in float32, C order, each image's patches transposed
+    (``[N, C, P]``, so that the similarities to one bank image are one contiguous matrix
+    product), the global descriptors, the box filter as two matrices, and the buffers of
+    one query. Per query: the global similarities, the ``top_images`` best bank images
+    (stable order: ties to the lower index, as ``lax.top_k``), one matrix product per
+    retrieved image into a preallocated ``[P, T * P]`` block, a partial sort for the k
+    largest per patch, the filter and the maximum. float32 throughout (the exported bank
+    is float32; the scores agree with the float64 reference within 1e-5).
+    """
+
+    def __init__(self, bank_patches, bank_globals, *, k: int, top_images: int, refine: int,
+                 grid):
+        bp = np.asarray(bank_patches, np.float32)
+        n, p, c = bp.shape
+        self.k, self.top_images, self.grid = int(k), int(top_images), tuple(int(g) for g in grid)
+        if self.grid[0] * self.grid[1] != p:
+            raise FormatError(f"visual k-NN grid {list(self.grid)} does not hold the bank's {p} "
+                              "patches per image")
+        self._bank_t = np.ascontiguousarray(bp.transpose(0, 2, 1))  # [N, C, P]
+        self._globals = np.ascontiguousarray(np.asarray(bank_globals, np.float32))  # [N, G]
+        self._bh = box_filter_matrix(self.grid[0], int(refine)).astype(np.float32)
+        self._bw_t = box_filter_matrix(self.grid[1], int(refine)).T.astype(np.float32).copy()
+        self._p = p
+        self._sims = np.empty((p, self.top_images * p), np.float32)  # [P, T * P]
+
+    def score(self, patches, glob) -> float:
+        """The image score of one query: ``patches [P, C]``, ``glob [G]`` (any norm)."""
+        q = np.asarray(patches, np.float32)
+        q = q / np.sqrt(np.maximum(np.einsum("pc,pc->p", q, q), 1e-24))[:, None]
+        g = np.asarray(glob, np.float32)
+        gs = self._globals @ (g / np.sqrt(max(float(g @ g), 1e-24)))
+        top = np.argsort(-gs, kind="stable")[:self.top_images]
+        p, sims = self._p, self._sims
+        for j, i in enumerate(top):
+            np.matmul(q, self._bank_t[i], out=sims[:, j * p:(j + 1) * p])
+        width = sims.shape[1]
+        best = np.partition(sims, width - self.k, axis=1)[:, width - self.k:]
+        m = self._bh @ (1.0 - best.mean(axis=1, dtype=np.float64)).astype(np.float32).reshape(
+            self.grid) @ self._bw_t
+        return float(m.max())
+
+
 # ----------------------------------------------------------------------------- stage classifier
 
 def _conv2d(x, w, b, stride, pad):
@@ -191,6 +257,44 @@ def stage_logits(params: Mapping, frame01, skill: int, *, num_convs: int):
     return h @ params["fc2"]["kernel"] + params["fc2"]["bias"]
 
 
+class StageCNN:
+    """:func:`stage_logits` with its parameters prepared once: kernels reshaped for the
+    im2col product and everything in float32 (as the flax network computes)."""
+
+    def __init__(self, params: Mapping, *, num_convs: int):
+        f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
+        self._convs = []
+        for i in range(num_convs):
+            c, n = params[f"conv{i}"], params[f"norm{i}"]
+            kh, kw, cin, cout = np.shape(c["kernel"])
+            self._convs.append((f(np.reshape(c["kernel"], (kh * kw * cin, cout))),
+                                f(c["bias"]), f(n["scale"]), f(n["bias"]), kh, kw))
+        self._embed = f(params["skill_embed"]["embedding"])
+        self._fc1 = (f(params["fc1"]["kernel"]), f(params["fc1"]["bias"]))
+        self._gate = (f(params["skill_gate"]["kernel"]), f(params["skill_gate"]["bias"]))
+        self._fc2 = (f(params["fc2"]["kernel"]), f(params["fc2"]["bias"]))
+
+    def __call__(self, image_uint8, skill: int):
+        """Logits ``[3]`` of one uint8 frame ``[S, S, 3]`` for ``skill``."""
+        x = image_uint8.astype(np.float32) * np.float32(2.0 / 255.0) - np.float32(1.0)
+        for w, b, scale, bias, kh, kw in self._convs:
+            h, wd, c = x.shape
+            xp = np.zeros((h + 2, wd + 2, c), np.float32)
+            xp[1:-1, 1:-1] = x
+            ho, wo = (h + 2 - kh) // 2 + 1, (wd + 2 - kw) // 2 + 1
+            cols = np.empty((ho, wo, kh * kw * c), np.float32)  # im2col, stride 2, pad 1
+            for i in range(kh):
+                for j in range(kw):
+                    cols[..., (i * kw + j) * c:(i * kw + j + 1) * c] = \
+                        xp[i:i + 2 * ho:2, j:j + 2 * wo:2]
+            x = gelu(_layer_norm(cols @ w + b, scale, bias))
+        feat = x.mean(axis=(0, 1))
+        emb = self._embed[skill]
+        h = gelu(np.concatenate([feat, emb]) @ self._fc1[0] + self._fc1[1])
+        h = h * (1.0 + emb @ self._gate[0] + self._gate[1])
+        return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
+
+
 def stage_output(probs, phase, *, pre_until, effect_from) -> RuntimeOutput:
     """Eqs. 9-10 for one frame (``ivadjax.moe.stage_output``)."""
     expected = np.array([phase < effect_from, phase >= pre_until, False])
@@ -217,7 +321,11 @@ class FusedRuntime:
     """
 
     def __init__(self, manifest, parameters, arrays, *, onnx_paths=None, sessions=None,
-                 node_name=None, source=None):
+                 node_name=None, source=None, backend: str = "numpy", _shared=None):
+        self._shared = {} if _shared is None else _shared
+        if backend not in ("numpy", "onnx"):
+            raise ValueError(f"backend must be 'numpy' or 'onnx', got {backend!r}")
+        self.backend = backend
         self.manifest = dict(manifest)
         self.parameters = dict(parameters)
         self._arrays = dict(arrays)
@@ -238,6 +346,8 @@ class FusedRuntime:
         alpha = np.exp(np.asarray(arrays["gate.log_alpha"], np.float64))
         self._gate_alpha = alpha[np.asarray(g["alpha_index"], np.int64)]
         self.receptive_field = int(g["receptive_field"])
+        if backend == "onnx":
+            self._build_step_graph()
         self.reset()
 
     # --- parameters
@@ -266,11 +376,26 @@ class FusedRuntime:
             self.gmr_thresholds = thr.reshape(s, m, k)
             self.gmr_alpha = np.broadcast_to(np.asarray(p.get("gmr_alpha"), np.float64),
                                               (s,)).copy()
+            self.conformal_gmr_thresholds = self.gmr_thresholds.copy()
+            if p.get("conformal_gmr_thresholds") is not None:
+                c = np.asarray(p["conformal_gmr_thresholds"], np.float64).reshape(-1)
+                cshape = tuple(int(v) for v in p.get("conformal_gmr_thresholds_shape",
+                                                     (s, m, k)))
+                if cshape != (s, m, k) or c.size != s * m * k:
+                    raise FormatError(f"conformal_gmr_thresholds must have shape {[s, m, k]}, "
+                                      f"got {c.size} values with shape {list(cshape)}")
+                if not (c > 0).all():
+                    raise ValueError("conformal_gmr_thresholds must be positive")
+                self.conformal_gmr_thresholds = c.reshape(s, m, k)
         if "visual_knn" in self.experts:
             self.visual_knn_threshold = float(p["visual_knn_threshold"])
             self.visual_knn_alpha = float(p["visual_knn_alpha"])
             if not self.visual_knn_threshold > 0:
                 raise ValueError("visual_knn_threshold must be positive")
+            self.conformal_visual_knn_threshold = float(
+                p.get("conformal_visual_knn_threshold", self.visual_knn_threshold))
+            if not self.conformal_visual_knn_threshold > 0:
+                raise ValueError("conformal_visual_knn_threshold must be positive")
 
     def with_parameters(self, **changes) -> "FusedRuntime":
         """A runtime with some operator parameters changed (the model is shared)."""
@@ -279,16 +404,16 @@ class FusedRuntime:
             raise ValueError(f"only {list(FUSED_PARAMETERS)} may change, got {sorted(bad)}")
         params = dict(self.parameters)
         for key, v in changes.items():
-            if key == "gmr_thresholds":
+            if key in ("gmr_thresholds", "conformal_gmr_thresholds"):
                 v = np.asarray(v, np.float64)
-                params["gmr_thresholds_shape"] = list(v.shape)
+                params[f"{key}_shape"] = list(v.shape)
                 v = v.reshape(-1).tolist()
             elif isinstance(v, np.ndarray):
                 v = v.tolist()
             params[key] = v
         return FusedRuntime(self.manifest, params, self._arrays, onnx_paths=self._onnx_paths,
                             sessions=self._sessions, node_name=self.node_name,
-                            source=self.source)
+                            source=self.source, backend=self.backend, _shared=self._shared)
 
     # --- experts
 
@@ -312,15 +437,20 @@ class FusedRuntime:
     def _build_visual(self, cfg, sessions):
         self._sessions = dict(sessions or {})
         self.image_size = cfg.get("image_size")
+        shared = self._shared
         if "visual_knn" in self.experts:
             v = cfg["visual_knn"]
-            self._bank_p = np.asarray(self._arrays["knn_patches"], np.float64)
-            self._bank_g = np.asarray(self._arrays["knn_globals"], np.float64)
-            self._knn = dict(k=int(v["k"]), top_images=int(v["top_images"]),
-                             refine=int(v["refine"]), grid=tuple(v["grid"]))
+            if "knn" not in shared:  # made once per export, shared by with_parameters
+                shared["knn"] = TwoStageSearch(self._arrays["knn_patches"],
+                                               self._arrays["knn_globals"], k=int(v["k"]),
+                                               top_images=int(v["top_images"]),
+                                               refine=int(v["refine"]), grid=tuple(v["grid"]))
+            self._knn_search = shared["knn"]
             b = cfg["backbone"]
-            self._bb_mean = np.asarray(b["mean"], np.float32)
-            self._bb_std = np.asarray(b["std"], np.float32)
+            mean = np.asarray(b["mean"], np.float32)
+            std = np.asarray(b["std"], np.float32)
+            self._bb_scale = (np.float32(1.0 / 255.0) / std).astype(np.float32)
+            self._bb_shift = (-mean / std).astype(np.float32)
             self._bb_size = int(b["input_size"])
             if "backbone" not in self._sessions:
                 if "backbone" not in self._onnx_paths:
@@ -329,7 +459,10 @@ class FusedRuntime:
                 self._sessions["backbone"] = _session(self._onnx_paths["backbone"])
         if "stage_classifier" in self.experts:
             c = cfg["stage_classifier"]
-            self._stage = unflatten(self._arrays, "stage")
+            if "stage" not in shared:
+                shared["stage"] = StageCNN(unflatten(self._arrays, "stage"),
+                                           num_convs=len(c["widths"]))
+            self._stage_net = shared["stage"]
             self._stage_cfg = c
 
     def _gmr(self, features, skill):
@@ -342,16 +475,24 @@ class FusedRuntime:
                                   float(conf[m, 0])) for m, n in enumerate(self._gmr_names)}
         f = fuse(dist, eps, conf)
         out = RuntimeOutput(float(f.score[0]), float(f.eps[0]), bool(f.pred[0]), float(f.conf[0]))
-        return out, parts, skill * self._k + int(comp[0])
+        k = int(comp[0])
+        alarm = bool(np.max(dist[:, 0] / self.conformal_gmr_thresholds[skill][:, k]) > 1.0)
+        return out, parts, skill * self._k + k, alarm
+
+    def _backbone(self, image):
+        """float32 ``(patches [P, C], global [G])`` of one checked uint8 frame."""
+        x = image.astype(np.float32)
+        x *= self._bb_scale  # (x / 255 - mean) / std, folded into one scale and shift
+        x += self._bb_shift
+        patches, glob = self._sessions["backbone"].run(None, {"images": x[None]})
+        return patches[0].reshape(-1, patches.shape[-1]), glob[0]
 
     def backbone_features(self, image):
         """Backbone patches ``[P, C]`` and global descriptor ``[G]`` of one uint8 frame."""
-        x = (image.astype(np.float32) / np.float32(255.0) - self._bb_mean) / self._bb_std
-        patches, glob = self._sessions["backbone"].run(None, {"images": x[None]})
-        return patches[0].reshape(-1, patches.shape[-1]).astype(np.float64), glob[0].astype(np.float64)
+        p, g = self._backbone(np.asarray(image))
+        return p.astype(np.float64), g.astype(np.float64)
 
-    def _image(self, image, skill, phase):
-        """The visual experts' raw results at a camera frame."""
+    def _check_image(self, image):
         image = np.asarray(image)
         size = self.image_size
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
@@ -360,33 +501,98 @@ class FusedRuntime:
         if size is not None and image.shape[:2] != (size, size):
             raise ValueError(f"image_t must be {size}x{size} (the run's camera frames), got "
                              f"{image.shape[:2]}")
+        return image
+
+    def _image(self, image, skill, phase):
+        """The visual experts' raw results at a camera frame."""
         out = {}
         if "visual_knn" in self.experts:
-            patches, glob = self.backbone_features(image)
-            _, s = two_stage_score(self._bank_p, self._bank_g, patches, glob, **self._knn)
-            out["visual_knn"] = s
+            patches, glob = self._backbone(image)
+            out["visual_knn"] = self._knn_search.score(patches, glob)
         if "stage_classifier" in self.experts:
             c = self._stage_cfg
-            logits = stage_logits(self._stage, image.astype(np.float64) / 255.0, skill,
-                                  num_convs=len(c["widths"]))
+            logits = self._stage_net(image, skill)
             out["stage_classifier"] = stage_output(_softmax(logits), phase,
                                                    pre_until=c["pre_until"],
                                                    effect_from=c["effect_from"])
         return out
 
     def _visual_outputs(self):
-        res = {}
+        res, alarms = {}, {}
         if "visual_knn" in self.experts:
             s = self._held.get("visual_knn")
             if s is None:
-                res["visual_knn"] = _ABSTAIN
+                res["visual_knn"], alarms["visual_knn"] = _ABSTAIN, False
             else:
                 eps = s / self.visual_knn_threshold
                 res["visual_knn"] = RuntimeOutput(s, eps, bool(eps > 1.0),
                                                   float(confidence(eps, self.visual_knn_alpha)))
+                alarms["visual_knn"] = bool(s > self.conformal_visual_knn_threshold)
         if "stage_classifier" in self.experts:
             res["stage_classifier"] = self._held.get("stage_classifier", _ABSTAIN)
-        return res
+            alarms["stage_classifier"] = bool(res["stage_classifier"].pred)
+        return res, alarms
+
+    # --- the per-frame ONNX graph
+
+    def _build_step_graph(self):
+        if STEP_GRAPH not in self._sessions:
+            if STEP_GRAPH not in self._onnx_paths:
+                raise FormatError("this fused export has no per-frame graph step.onnx "
+                                  "(export it with format='onnx'), use backend='numpy'")
+            self._sessions[STEP_GRAPH] = _session(self._onnx_paths[STEP_GRAPH])
+        sess = self._sessions[STEP_GRAPH]
+        self._step_inputs = {i.name: i for i in sess.get_inputs()}
+        self._step_outputs = [o.name for o in sess.get_outputs()]
+        self._state_names = [n for n in self._step_inputs if n.startswith("state_")]
+        max_window = int(self._step_inputs["state_raw"].shape[0])
+        if self.window > max_window:
+            raise ValueError(f"window must be <= {max_window} with the per-frame graph, got "
+                             f"{self.window}")
+        f32 = lambda v: np.asarray(v, np.float32)  # noqa: E731
+        knn = "visual_knn" in self.experts
+        params = {"gmr_thresholds": f32(self.gmr_thresholds), "gmr_alpha": f32(self.gmr_alpha),
+                  "visual_knn_threshold": f32(self.visual_knn_threshold if knn else 1.0),
+                  "visual_knn_alpha": f32(self.visual_knn_alpha if knn else 1.0),
+                  "decision_threshold": f32(self.decision_threshold),
+                  "window": np.asarray(self.window, np.int32),
+                  "conformal_gmr_thresholds": f32(self.conformal_gmr_thresholds),
+                  "conformal_visual_knn_threshold": f32(
+                      self.conformal_visual_knn_threshold if knn else 1.0)}
+        self._step_params = {n: params[n] for n in self._step_inputs if n in params}
+        self._blank = {}
+        if knn:
+            p = self._step_inputs["patches"].shape
+            self._blank["patches"] = np.zeros(p, np.float32)
+            self._blank["global_features"] = np.zeros(
+                self._step_inputs["global_features"].shape, np.float32)
+        if "image" in self._step_inputs:
+            self._blank["image"] = np.zeros(self._step_inputs["image"].shape, np.float32)
+
+    def _step_onnx(self, features, image, skill, phase) -> FusedStep:
+        feed = dict(self._ostate)
+        feed.update(self._step_params)
+        feed.update(features=features.astype(np.float32), skill=np.asarray(skill, np.int32),
+                    phase=np.asarray(phase, np.float32),
+                    has_image=np.asarray(image is not None))
+        feed.update(self._blank)
+        if image is not None:
+            if "patches" in feed:
+                feed["patches"], feed["global_features"] = self._backbone(image)
+            if "image" in feed:
+                feed["image"] = image.astype(np.float32) * np.float32(1.0 / 255.0)
+        res = dict(zip(self._step_outputs, self._sessions[STEP_GRAPH].run(None, feed)))
+        self._ostate = {n: res["next_" + n[len("state_"):]] for n in self._state_names}
+        row = lambda r: RuntimeOutput(float(r[0]), float(r[1]), bool(r[2] > 0.5),  # noqa: E731
+                                      float(r[3]))
+        experts = {n: row(r) for n, r in zip(self.experts, res["experts"])}
+        parts = {n: row(r) for n, r in zip(self.gate_inputs, res["parts"])}
+        return FusedStep(decision=bool(res["decision"]), raw=bool(res["raw"]),
+                         prob=float(res["prob"]),
+                         weights=dict(zip(self.gate_inputs, res["weights"].tolist())),
+                         expert_prob=dict(zip(self.gate_inputs, res["expert_prob"].tolist())),
+                         experts=experts, parts=parts,
+                         alarms={n: bool(a) for n, a in zip(self.experts, res["alarms"])})
 
     # --- streaming
 
@@ -398,6 +604,10 @@ class FusedRuntime:
         self._valid = np.zeros((r,), bool)
         self._raw = deque(maxlen=self.window)
         self._held: dict = {}
+        if self.backend == "onnx":
+            self._ostate = {n: np.zeros(self._step_inputs[n].shape,
+                                        _ORT_TYPES[self._step_inputs[n].type])
+                            for n in self._state_names}
 
     def step(self, features_t, image_t=None, skill_t=0, phase_t=0.0) -> FusedStep:
         """Scores the next frame of the execution.
@@ -421,17 +631,22 @@ class FusedRuntime:
         if not (float(skill_t).is_integer() and 0 <= int(skill_t) < len(self.skill_names)):
             raise ValueError(f"skill_t must be an index into {self.skill_names}, got {skill_t!r}")
         skill, phase = int(skill_t), float(phase_t)
-        experts, parts, groups = {}, {}, {}
+        if image_t is not None:
+            image_t = self._check_image(image_t)
+        if self.backend == "onnx":
+            return self._step_onnx(features_t, image_t, skill, phase)
+        experts, parts, groups, alarms = {}, {}, {}, {}
         if "gmr" in self.experts:
-            out, gparts, group = self._gmr(features_t, skill)
+            out, gparts, group, alarms["gmr"] = self._gmr(features_t, skill)
             experts["gmr"] = out
             parts.update(gparts)
             groups.update({n: group for n in gparts})
         if image_t is not None:
             self._held.update(self._image(image_t, skill, phase))
-        vis = self._visual_outputs()
+        vis, vis_alarms = self._visual_outputs()
         experts.update(vis)
         parts.update(vis)
+        alarms.update(vis_alarms)
         eps = np.array([parts[n].eps for n in self.gate_inputs], np.float64)
         group = np.array([groups.get(n, 0) for n in self.gate_inputs], np.int64)
         row, p = _gate_row(eps, group, phase, skill, self._log_scale, self._gate_alpha,
@@ -449,7 +664,7 @@ class FusedRuntime:
         return FusedStep(decision=bool(decision), raw=bool(raw), prob=prob,
                          weights=dict(zip(self.gate_inputs, w.tolist())),
                          expert_prob=dict(zip(self.gate_inputs, p.tolist())),
-                         experts=experts, parts=parts)
+                         experts=experts, parts=parts, alarms=alarms)
 
     def score_episode(self, features, skill, phase, images=None, frame_index=None) -> dict:
         """Steps through one execution from its start (``reset`` first).
@@ -480,6 +695,10 @@ class FusedRuntime:
                 "prob": np.array([s.prob for s in steps]),
                 "weights": np.array([[s.weights[n] for n in self.gate_inputs] for s in steps]),
                 "experts": experts, "parts": parts}
+
+
+_ORT_TYPES = {"tensor(float)": np.float32, "tensor(double)": np.float64,
+              "tensor(int32)": np.int32, "tensor(int64)": np.int64, "tensor(bool)": np.bool_}
 
 
 def _session(path):

@@ -9,6 +9,7 @@ backbone as an ONNX graph (``backbone_onnx_bytes``, converted by ``jax2onnx``).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any, Mapping, Optional
 
@@ -108,10 +109,45 @@ def onnx_apply(backbone):
     return apply
 
 
+def _onnx_conv2d(x, w, stride, padding, groups):
+    """``ivadjax.models._layers.conv2d`` as one ``lax.conv_general_dilated``, which
+    jax2onnx writes as one ONNX ``Conv`` (with ``group``)."""
+    import jax
+
+    from ivadjax.models._layers import _pad_pairs
+
+    pad = _pad_pairs(padding, x.shape[1:3], w.shape[0], stride)
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), pad,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        feature_group_count=groups)
+
+
+@contextlib.contextmanager
+def _onnx_convolutions():
+    """While converting: the backbone's convolutions as plain convolutions.
+
+    ``conv2d`` writes depthwise convolutions as ``k*k`` shifted multiply-adds and small
+    dense ones as im2col products, the fast forms on XLA:CPU; converted to ONNX they
+    become hundreds of Slice/Mul/Add nodes that ONNX Runtime runs one by one (68 ms for
+    MobileNetV2 at 64x64 on the 2-core CPU, most of it in those nodes). The same
+    function as ONNX ``Conv`` nodes is what ONNX Runtime is fast at; the values are
+    those of ``conv2d`` (the same sums, in another order).
+    """
+    from ivadjax.models import _layers
+
+    saved = _layers.conv2d
+    _layers.conv2d = _onnx_conv2d
+    try:
+        yield
+    finally:
+        _layers.conv2d = saved
+
+
 def backbone_onnx_bytes(backbone, *, opset: int = 17) -> bytes:
     """``backbone.apply(params, images)`` as an ONNX graph for one frame.
 
-    Converted from :func:`onnx_apply` (equal to ``backbone.apply``). Input ``images`` float32 ``[1, S, S, 3]`` (resized to S and normalised with the
+    Converted from :func:`onnx_apply` (equal to ``backbone.apply``), its convolutions as
+    ONNX ``Conv`` nodes (see ``_onnx_convolutions``). Input ``images`` float32 ``[1, S, S, 3]`` (resized to S and normalised with the
     backbone's mean and std, as ``backbone.preprocess`` does); outputs ``patches``
     ``[1, h, w, C]`` and ``global_features`` ``[1, G]``. The batch is fixed at 1 (the
     robot's case): with a symbolic batch axis the conversion fails on a shape comparison.
@@ -124,10 +160,11 @@ def backbone_onnx_bytes(backbone, *, opset: int = 17) -> bytes:
     except ImportError:  # pragma: no cover
         raise ImportError("the ONNX export needs jax2onnx (pip install jax2onnx)") from None
     params, apply, s = backbone.params, onnx_apply(backbone), backbone.input_size
-    model = to_onnx(lambda x: apply(params, x),
-                    inputs=[jax.ShapeDtypeStruct((1, s, s, 3), jnp.float32)],
-                    model_name=f"ivadjax_backbone_{backbone.name}", opset=opset,
-                    input_names=["images"], output_names=["patches", "global_features"])
+    with _onnx_convolutions():
+        model = to_onnx(lambda x: apply(params, x),
+                        inputs=[jax.ShapeDtypeStruct((1, s, s, 3), jnp.float32)],
+                        model_name=f"ivadjax_backbone_{backbone.name}", opset=opset,
+                        input_names=["images"], output_names=["patches", "global_features"])
     return model.SerializeToString()
 
 
@@ -202,7 +239,8 @@ def _gate_part(gate, cfg, arrays):
 
 
 def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
-                  calibration: Optional[Mapping[str, Any]] = None, onnx: bool = False):
+                  calibration: Optional[Mapping[str, Any]] = None, onnx: bool = False,
+                  require_onnx: bool = True):
     """The ``(manifest, parameters, arrays, graphs)`` of a run's fused export.
 
     Args:
@@ -212,8 +250,11 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
             matches ``score_run``).
         key: PRNG key of the coreset's first point (default ``jax.random.key(0)``).
         calibration: statistics to record (e.g. the run's conformal calibration).
-        onnx: convert the backbone to ONNX (needed when the run has a visual k-NN
-            expert).
+        onnx: convert the backbone and the per-frame scoring (``step.onnx``, see
+            ``ivadjax.export.frame_onnx_bytes``) to ONNX (needed when the run has a
+            visual k-NN expert).
+        require_onnx: refuse a visual run without ``onnx`` (``False``: the payload
+            without graphs, e.g. for ``make_frame_step``).
 
     Returns:
         ``(manifest, parameters, arrays, graphs)``; ``graphs`` maps graph names to
@@ -241,12 +282,13 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
     if "gmr" in run.experts:
         feature_names, skill_names = _gmr_part(run.experts["gmr"], cfg, arrays, params)
     if "visual_knn" in run.experts:
-        if not onnx:
+        if not onnx and require_onnx:
             raise ValueError("a run with a visual k-NN expert exports its backbone as ONNX: "
                              "use format='onnx'")
         backbone = run.context.backbone
         _knn_part(run.experts["visual_knn"], backbone, cfg, arrays, params, coreset_ratio, key)
-        graphs["backbone"] = backbone_onnx_bytes(backbone)
+        if onnx:
+            graphs["backbone"] = backbone_onnx_bytes(backbone)
     elif coreset_ratio is not None:
         raise ValueError("coreset_ratio needs a run with a visual k-NN expert")
     if "stage_classifier" in run.experts:
@@ -260,10 +302,11 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
         cfg["image_size"] = int(sim.make_task(cfg["task"]).image_size)
     except Exception:  # an unknown task: frames are checked for the backbone size only
         cfg["image_size"] = None
+    calibration = dict(calibration or {})
+    _conformal_part(cfg, params, calibration)
     cfg.update(feature_names=feature_names, skill_names=skill_names,
                parameter_names=list(params))
     names = list(arrays)
-    calibration = dict(calibration or {})
     manifest = {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
         "ivadjax_version": ivadjax.__version__, "kind": "fused", "dtype": "float32",
@@ -278,4 +321,27 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
     arrays = {n: np.asarray(a, np.float32) for n, a in arrays.items()}
     manifest["config_hash"] = config_hash(manifest)
     manifest["content_hash"] = content_hash(manifest, arrays)
+    if onnx:
+        from ivadjax.export._frame import FRAME_GRAPH, frame_onnx_bytes
+
+        graphs[FRAME_GRAPH] = frame_onnx_bytes(manifest, arrays)
     return manifest, params, arrays, graphs
+
+
+def _conformal_part(cfg, params, calibration):
+    """The conformal alarm thresholds (operator parameters): from the calibration
+    statistics of ``ivadjax calibrate`` where it set them, else the run's thresholds."""
+    thr = np.asarray(params["gmr_thresholds"], np.float64)
+    shape = list(params["gmr_thresholds_shape"])
+    got = calibration.get("conformal_gmr_thresholds")
+    if got is not None:
+        got = np.asarray(got, np.float64).reshape(-1)
+        if got.size != thr.size:
+            raise ValueError(f"calibration's conformal_gmr_thresholds has {got.size} values; "
+                             f"the run's GMR has {shape} = {thr.size}")
+        thr = got
+    params["conformal_gmr_thresholds"] = thr.tolist()
+    params["conformal_gmr_thresholds_shape"] = shape
+    if "visual_knn" in cfg["experts"]:
+        params["conformal_visual_knn_threshold"] = float(calibration.get(
+            "conformal_visual_knn_threshold", params["visual_knn_threshold"]))

@@ -1,12 +1,22 @@
-"""Conformal calibration of a run's GMR expert on fresh normal episodes.
+"""Conformal calibration of a run's GMR and visual k-NN experts on fresh normal episodes.
 
 ``calibrate_run(run_dir, a)`` simulates normal executions of the run's task that no fit
 used (split ``conformal``, and a second split ``conformal_check`` to measure the rate
 achieved), sets the per-skill GMR thresholds by ``ivadjax.calib.calibrate_skill_gmr``
-(frame level: per skill and mixture component; episode level: one factor), and writes::
+(frame level: per skill and mixture component; episode level: one factor) and, for a run
+with a visual k-NN expert (episodes rendered), its threshold by
+``ivadjax.calib.calibrate_visual_threshold`` (frame level: per camera frame; episode
+level: the largest score of an episode), and writes::
 
     RUN/calibrated/gmr.npz            the calibrated SkillGMR (load with load_calibrated)
-    RUN/calibrated/calibration.json   target, level, sizes, achieved rate and its interval
+    RUN/calibrated/calibration.json   target, level, sizes, achieved rates and their
+                                      intervals, the conformal thresholds
+                                      (conformal_gmr_thresholds [S*M*K] with its shape,
+                                      conformal_visual_knn_threshold)
+
+A fused export of the run (``ivadjax export``) takes the conformal thresholds as its
+operator parameters ``conformal_gmr_thresholds`` / ``conformal_visual_knn_threshold``:
+the runtime's per-expert alarms (``FusedStep.alarms``) use them.
 
 The folder is written under a temporary name and renamed; an existing one is replaced
 only with ``overwrite=True``.
@@ -40,11 +50,45 @@ def _achieved(model, episodes, level: str) -> dict:
             "achieved_trials": n, "achieved_interval_95": [float(lo), float(hi)]}
 
 
+def _image_scores(model, backbone, episodes) -> np.ndarray:
+    """``[B, Tf]`` visual k-NN image score of every camera frame of ``episodes``."""
+    from ivadjax import moe
+
+    out = moe.visual_knn_detect(model, backbone, episodes)
+    return np.asarray(out.score)[:, np.asarray(episodes.frame_index)]
+
+
+def _calibrate_visual(run, splits, a, per, check_episodes, log) -> dict:
+    """The visual k-NN expert's conformal threshold (flat statistics)."""
+    from ivadjax import calib
+
+    model, backbone = run.experts["visual_knn"], run.context.backbone
+    cal = _image_scores(model, backbone, splits["conformal"])
+    thr, st = calib.calibrate_visual_threshold(cal, a, level=per)
+    out = {"conformal_visual_knn_threshold": thr,
+           "visual_knn_run_threshold": float(np.asarray(model.threshold)),
+           "visual_knn_calibration_scores": st["calibration_scores"]}
+    if check_episodes:
+        fresh = _image_scores(model, backbone, splits["conformal_check"])
+        r = calib.visual_false_alarm_rate(fresh, thr, level=per)
+        before = calib.visual_false_alarm_rate(fresh, float(np.asarray(model.threshold)),
+                                               level=per)
+        out.update(visual_knn_achieved_false_alarm_rate=r["rate"],
+                   visual_knn_achieved_alarms=r["alarms"], visual_knn_achieved_trials=r["n"],
+                   visual_knn_achieved_interval_95=[float(r["low"]), float(r["high"])],
+                   visual_knn_uncalibrated_false_alarm_rate=before["rate"])
+        log(f"visual k-NN false-alarm rate per {'episode' if per == 'episode' else 'camera frame'}"
+            f": target {a:g}, achieved {r['rate']:.4f} ({r['alarms']} / {r['n']}; 95 % "
+            f"interval {r['low']:.4f}-{r['high']:.4f})")
+    return out
+
+
 def calibrate_run(run_dir: str, false_alarm_rate: float, *, per: str = "episode",
                   episodes: Optional[int] = None, check_episodes: Optional[int] = None,
                   seed: int = 1, overwrite: bool = False, backend: str = "auto",
                   log: Callable = print) -> dict:
-    """Calibrates a run's GMR expert to a false-alarm rate and writes it into the run.
+    """Calibrates a run's GMR (and visual k-NN) expert to a false-alarm rate and writes it
+    into the run.
 
     Args:
         run_dir: a run folder with a ``gmr`` expert.
@@ -90,22 +134,29 @@ def calibrate_run(run_dir: str, false_alarm_rate: float, *, per: str = "episode"
     out = os.path.join(os.fspath(run_dir), CALIBRATED_DIR)
     if os.path.lexists(out) and not overwrite:
         raise FileExistsError(f"{out!r} exists; pass overwrite (--overwrite) to replace it")
-    run = load_run(run_dir, backbone=False)
-    if "gmr" not in run.experts:
+    probe = load_run(run_dir, backbone=False)
+    if "gmr" not in probe.experts:
         raise ValueError(f"run {run_dir!r} has no gmr expert to calibrate "
-                         f"(experts: {list(run.experts)})")
+                         f"(experts: {list(probe.experts)})")
+    visual = "visual_knn" in probe.experts
+    run = load_run(run_dir) if visual else probe  # the visual expert needs the backbone
     task = sim.make_task(run.manifest["task"])
     sizes = {"conformal": episodes, "conformal_check": check_episodes}
-    splits = simulate_splits(task, jax.random.key(seed), sizes, backend=backend, render=False,
+    splits = simulate_splits(task, jax.random.key(seed), sizes, backend=backend, render=visual,
                              anomalies={n: ("none",) for n in sizes})
     model, stats = calib.calibrate_skill_gmr(run.experts["gmr"], splits["conformal"], a,
                                              level=per)
+    d_max = np.asarray(model.detectors.d_max, np.float64)  # [S, M, K]
+    stats["conformal_gmr_thresholds"] = d_max.reshape(-1).tolist()
+    stats["conformal_gmr_thresholds_shape"] = list(d_max.shape)
     stats = {"expert": "gmr", "false_alarm_rate": a, "level": per, "seed": int(seed),
              "calibration_episodes": episodes,
              "calibration_frames": int(np.size(splits["conformal"].label)),
              "calibration_split": "conformal", "check_split": "conformal_check",
              "check_episodes": check_episodes, **{
                  k: v for k, v in stats.items() if k not in ("false_alarm_rate", "level")}}
+    if visual:
+        stats.update(_calibrate_visual(run, splits, a, per, check_episodes, log))
     # flat statistics (scalars and flat lists), so that every export format can hold them
     if check_episodes:
         stats.update(_achieved(model, splits["conformal_check"], per))
