@@ -69,6 +69,11 @@ def abstain_before_first_frame(out, frame_index, num_steps: int):
                      pred=jnp.asarray(out.pred) & ok, conf=jnp.where(ok, out.conf, 0.0))
 
 
-def batched(fn: Callable, x, batch: int) -> np.ndarray:
-    """``fn`` over ``x`` in slices of ``batch`` rows, concatenated on the host."""
-    return np.concatenate([np.asarray(fn(x[i:i + batch])) for i in range(0, len(x), batch)])
+def batched(fn: Callable, x, batch: int, desc: str = None) -> np.ndarray:
+    """``fn`` over ``x`` in slices of ``batch`` rows, concatenated on the host (a tqdm
+    progress bar over the rows when ``desc`` names it)."""
+    starts = range(0, len(x), batch)
+    if desc is not None:
+        from tqdm.auto import tqdm
+        starts = tqdm(starts, desc=desc, unit="batch", leave=False)
+    return np.concatenate([np.asarray(fn(x[i:i + batch])) for i in starts])

@@ -47,13 +47,14 @@ def _check_backbone(backbone) -> None:
                          f"got {type(backbone).__name__}")
 
 
-def _image_scores(model_bank, backbone, images, *, k, top_images, refine, batch):
+def _image_scores(model_bank, backbone, images, *, k, top_images, refine, batch,
+                  desc="visual k-NN: scoring"):
     def one(x):
         patches, glob = backbone.extract(x)
         _, s = knn.score(model_bank, patches, glob, k=k, top_images=top_images, refine=refine)
         return s
 
-    return batched(one, images, batch)
+    return batched(one, images, batch, desc=desc)
 
 
 def fit_visual_knn(bank_episodes: Episodes, calib_episodes: Episodes, backbone, *,
@@ -91,12 +92,17 @@ def fit_visual_knn(bank_episodes: Episodes, calib_episodes: Episodes, backbone, 
     batch_size = check_positive_int("batch_size", batch_size)
 
     images = bframes.reshape((-1,) + bframes.shape[2:])
-    feats = [backbone.extract(images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
+    from tqdm.auto import tqdm
+
+    feats = [backbone.extract(images[i:i + batch_size])
+             for i in tqdm(range(0, len(images), batch_size), desc="visual k-NN: bank features",
+                           unit="batch", leave=False)]
     patches = np.concatenate([np.asarray(p) for p, _ in feats])
     glob = np.concatenate([np.asarray(g) for _, g in feats])
     bank = knn.build_bank(patches, glob)
     cal = _image_scores(bank, backbone, cframes.reshape((-1,) + cframes.shape[2:]), k=k,
-                        top_images=top_images, refine=refine, batch=batch_size)
+                        top_images=top_images, refine=refine, batch=batch_size,
+                        desc="visual k-NN: calibration")
     thr = float(np.quantile(cal, threshold_quantile))
     return VisualKNN(bank=bank, threshold=jnp.asarray(max(thr, 1e-6), jnp.float32),
                      alpha=jnp.asarray(alpha, jnp.float32), k=k, top_images=top_images,
