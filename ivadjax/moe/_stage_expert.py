@@ -102,7 +102,7 @@ def _stage_probs(model, xb, sb):
 
 def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: int = 8,
                      batch_size: int = 128, learning_rate: float = 2e-3,
-                     weight_decay: float = 1e-4, val_fraction: float = 0.2, patience: int = 3,
+                     weight_decay: float = 1e-4, val_fraction: float = 0.1, patience: int = 8,
                      checkpoint_dir: str = None, progress: str = None) -> StageExpert:
     """Trains the stage classifier on simulated successes and failures.
 
