@@ -42,12 +42,17 @@ class TrainConfig(NamedTuple):
         batch_size: training examples per minibatch.
         patience: epochs without a better validation loss before stopping.
         checkpoint_every: epochs between checkpoints (with ``checkpoint_dir``).
+        host_loop: run an epoch's minibatch steps as one compiled step each, called
+            from the host, instead of one ``lax.scan`` (the same arithmetic). XLA:CPU
+            runs convolution gradients inside a loop about 15x slower than the same
+            step compiled alone, so a CNN trains this way on a CPU.
     """
 
     epochs: int = 100
     batch_size: int = 64
     patience: int = 20
     checkpoint_every: int = 10
+    host_loop: bool = False
 
 
 class TrainState(NamedTuple):
@@ -102,22 +107,25 @@ def init_state(params, learning_rate, weight_decay, decay_mask=None, hyper=None)
                       hyper=hyper)
 
 
-def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
-           batch_size, patience, decay_mask):
-    """One epoch for one sweep point: shuffled minibatch steps, validation, selection."""
-    opt = make_optimizer(0.0, 0.0, decay_mask)  # the values in opt_state are the ones used
+def _batches(state: TrainState, key, train_idx, *, n_batches, batch_size):
+    """``[n_batches, batch_size]`` example indices of this epoch (shuffled)."""
     perm = jax.random.permutation(jax.random.fold_in(key, state.epoch), train_idx)
-    batches = perm[: n_batches * batch_size].reshape(n_batches, batch_size)
-    loss = lambda p, idx: loss_fn(p, data, idx, static, state.hyper)  # noqa: E731
+    return perm[: n_batches * batch_size].reshape(n_batches, batch_size)
 
-    def step(carry, idx):
-        p, o = carry
-        value, grad = jax.value_and_grad(loss)(p, idx)
-        upd, o = opt.update(grad, o, p)
-        return (optax.apply_updates(p, upd), o), value
 
-    (params, opt_state), losses = jax.lax.scan(step, (state.params, state.opt_state), batches)
-    val = loss(params, val_idx)
+def _step(carry, idx, *, data, hyper, loss_fn, static, decay_mask):
+    """One AdamW step on the examples ``idx``: ``((params, opt_state), loss)``."""
+    opt = make_optimizer(0.0, 0.0, decay_mask)  # the values in opt_state are the ones used
+    p, o = carry
+    value, grad = jax.value_and_grad(lambda q: loss_fn(q, data, idx, static, hyper))(p)
+    upd, o = opt.update(grad, o, p)
+    return (optax.apply_updates(p, upd), o), value
+
+
+def _select(state: TrainState, params, opt_state, losses, data, val_idx, *, loss_fn, static,
+            patience):
+    """Validation after an epoch's steps, and the early-stopping bookkeeping."""
+    val = loss_fn(params, data, val_idx, static, state.hyper)
     better = (val < state.best_val - 1e-6) & ~state.stopped
     pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(better, a, b), new, old)  # noqa: E731
     since = jnp.where(better, 0, state.since + 1)
@@ -130,6 +138,17 @@ def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static,
     return new, jnp.mean(losses), val
 
 
+def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
+           batch_size, patience, decay_mask):
+    """One epoch for one sweep point: shuffled minibatch steps, validation, selection."""
+    batches = _batches(state, key, train_idx, n_batches=n_batches, batch_size=batch_size)
+    step = functools.partial(_step, data=data, hyper=state.hyper, loss_fn=loss_fn,
+                             static=static, decay_mask=decay_mask)
+    (params, opt_state), losses = jax.lax.scan(step, (state.params, state.opt_state), batches)
+    return _select(state, params, opt_state, losses, data, val_idx, loss_fn=loss_fn,
+                   static=static, patience=patience)
+
+
 @functools.partial(jax.jit, static_argnames=("loss_fn", "static", "n_batches", "batch_size",
                                              "patience", "decay_mask", "sweep"))
 def _run_epoch(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches, batch_size,
@@ -139,6 +158,53 @@ def _run_epoch(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batch
     if sweep:  # one program over the sweep axis of state and key; data is shared
         fn = jax.vmap(fn, in_axes=(0, 0, None, None, None))
     return fn(state, key, data, train_idx, val_idx)
+
+
+def _sweepable(fn, sweep, in_axes):
+    return jax.vmap(fn, in_axes=in_axes) if sweep else fn
+
+
+@functools.partial(jax.jit, static_argnames=("n_batches", "batch_size", "sweep"))
+def _host_batches(state, key, train_idx, *, n_batches, batch_size, sweep):
+    fn = functools.partial(_batches, n_batches=n_batches, batch_size=batch_size)
+    return _sweepable(fn, sweep, (0, 0, None))(state, key, train_idx)
+
+
+@functools.partial(jax.jit, static_argnames=("loss_fn", "static", "decay_mask", "sweep"),
+                   donate_argnums=(0, 1))
+def _host_step(params, opt_state, hyper, idx, data, *, loss_fn, static, decay_mask, sweep):
+    def fn(p, o, h, i):
+        return _step((p, o), i, data=data, hyper=h, loss_fn=loss_fn, static=static,
+                     decay_mask=decay_mask)
+    (params, opt_state), value = _sweepable(fn, sweep, (0, 0, 0, 0))(params, opt_state, hyper,
+                                                                      idx)
+    return params, opt_state, value
+
+
+@functools.partial(jax.jit, static_argnames=("loss_fn", "static", "patience", "sweep"))
+def _host_select(state, params, opt_state, losses, data, val_idx, *, loss_fn, static, patience,
+                 sweep):
+    fn = functools.partial(_select, data=data, val_idx=val_idx, loss_fn=loss_fn, static=static,
+                           patience=patience)
+    return _sweepable(lambda s, p, o, l: fn(s, p, o, l), sweep, (0, 0, 0, 0))(
+        state, params, opt_state, losses)
+
+
+def _run_epoch_host(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
+                    batch_size, patience, decay_mask, sweep):
+    """:func:`_run_epoch` with the minibatch steps called one by one from the host."""
+    batches = _host_batches(state, key, train_idx, n_batches=n_batches, batch_size=batch_size,
+                            sweep=sweep)
+    params = jax.tree.map(jnp.copy, state.params)
+    opt_state = jax.tree.map(jnp.copy, state.opt_state)
+    losses = []
+    for b in range(n_batches):
+        params, opt_state, value = _host_step(params, opt_state, state.hyper, batches[..., b, :],
+                                              data, loss_fn=loss_fn, static=static,
+                                              decay_mask=decay_mask, sweep=sweep)
+        losses.append(value)
+    return _host_select(state, params, opt_state, jnp.stack(losses, axis=-1), data, val_idx,
+                        loss_fn=loss_fn, static=static, patience=patience, sweep=sweep)
 
 
 def _checkpoint_manager(directory: str):
@@ -241,6 +307,7 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         if restored is not None:
             state, history = restored
     tr, va = jnp.asarray(train_idx), jnp.asarray(val_idx)
+    run_epoch = _run_epoch_host if config.host_loop else _run_epoch
     start = int(np.max(np.asarray(state.epoch)))
     bar = None
     if progress is not None:
@@ -251,7 +318,7 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
             if bool(np.all(np.asarray(state.stopped))):
                 break
             active = ~np.asarray(state.stopped)
-            state, tr_loss, val_loss = _run_epoch(state, key, data, tr, va, **static_kw)
+            state, tr_loss, val_loss = run_epoch(state, key, data, tr, va, **static_kw)
             val_np = np.asarray(val_loss)
             if not np.all(np.isfinite(val_np[active])):
                 raise ValueError("training diverged (non-finite validation loss); lower the "

@@ -105,3 +105,24 @@ def test_bad_arguments(kw, match):
     args.update(kw)
     with pytest.raises(ValueError, match=match):
         fit(_loss, init_state(_params(), 0.1, 0.0), DATA, **args)
+
+
+def test_host_loop_equals_the_scanned_epoch_alone_and_vmapped():
+    """Steps called one by one from the host (the CPU path of the stage CNN) give what
+    the one-program epoch gives, for one run and for a vmapped sweep."""
+    a, ha = _run(0.05)
+    b, hb = fit(_loss, init_state(_params(), 0.05, 1e-4, _no_decay_on_bias), DATA,
+                key=jax.random.key(1), train_idx=TR, val_idx=VA,
+                config=CFG._replace(host_loop=True), decay_mask=_no_decay_on_bias)
+    for x, y in zip(jax.tree.leaves(a.best_params), jax.tree.leaves(b.best_params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(ha["val_loss"], hb["val_loss"], rtol=1e-5)
+    lrs = jnp.asarray([0.01, 0.05])
+    keys = jax.random.split(jax.random.key(3), 2)
+    states = jax.vmap(lambda lr: init_state(_params(), lr, 1e-4, _no_decay_on_bias))(lrs)
+    out = {}
+    for host in (False, True):
+        out[host], _ = fit(_loss, states, DATA, key=keys, train_idx=TR, val_idx=VA,
+                           config=CFG._replace(host_loop=host), decay_mask=_no_decay_on_bias)
+    np.testing.assert_allclose(np.asarray(out[False].best_params["w"]),
+                               np.asarray(out[True].best_params["w"]), rtol=1e-5, atol=1e-6)

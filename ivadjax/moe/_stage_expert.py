@@ -142,7 +142,9 @@ def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: i
     image_size = check_positive_int("image_size", image_size)
     config = TrainConfig(epochs=check_positive_int("epochs", epochs),
                          batch_size=check_positive_int("batch_size", batch_size),
-                         patience=check_positive_int("patience", patience))
+                         patience=check_positive_int("patience", patience),
+                         # XLA:CPU runs convolution gradients inside a loop far slower
+                         host_loop=jax.default_backend() == "cpu")
     learning_rate = check_range("learning_rate", learning_rate, low=0.0, low_open=True)
     weight_decay = check_range("weight_decay", weight_decay, low=0.0)
     val_fraction = check_range("val_fraction", val_fraction, low=0.0, high=1.0,
