@@ -311,6 +311,20 @@ _ABSTAIN = RuntimeOutput(score=0.0, eps=0.0, pred=False, conf=0.0)
 
 # ----------------------------------------------------------------------------- runtime
 
+def _threshold_array(p: Mapping, name: str, shape: tuple) -> np.ndarray:
+    """The positive thresholds ``p[name]`` (flat, with ``p[name + "_shape"]`` beside
+    them) as an array of ``shape``."""
+    thr = np.asarray(p.get(name, []), np.float64).reshape(-1)
+    given = tuple(int(v) for v in p.get(f"{name}_shape", shape))
+    size = int(np.prod(shape))
+    if given != tuple(shape) or thr.size != size:
+        raise FormatError(f"{name} must have shape {list(shape)} ({size} values), got "
+                          f"{thr.size} values with shape {list(given)}")
+    if not (thr > 0).all():
+        raise ValueError(f"{name} must be positive")
+    return thr.reshape(shape)
+
+
 class FusedRuntime:
     """A run's fused detector (``kind: fused`` export), one frame at a time.
 
@@ -366,27 +380,13 @@ class FusedRuntime:
         if "gmr" in self.experts:
             s, m, k = (len(self.skill_names), len(self.config["gmr"]["modality_names"]),
                        int(self.config["gmr"]["num_components"]))
-            thr = np.asarray(p.get("gmr_thresholds", []), np.float64).reshape(-1)
-            shape = tuple(int(v) for v in p.get("gmr_thresholds_shape", (s, m, k)))
-            if shape != (s, m, k) or thr.size != s * m * k:
-                raise FormatError(f"gmr_thresholds must have shape {[s, m, k]} ({s * m * k} "
-                                  f"values), got {thr.size} values with shape {list(shape)}")
-            if not (thr > 0).all():
-                raise ValueError("gmr_thresholds must be positive")
-            self.gmr_thresholds = thr.reshape(s, m, k)
+            self.gmr_thresholds = _threshold_array(p, "gmr_thresholds", (s, m, k))
             self.gmr_alpha = np.broadcast_to(np.asarray(p.get("gmr_alpha"), np.float64),
                                               (s,)).copy()
             self.conformal_gmr_thresholds = self.gmr_thresholds.copy()
             if p.get("conformal_gmr_thresholds") is not None:
-                c = np.asarray(p["conformal_gmr_thresholds"], np.float64).reshape(-1)
-                cshape = tuple(int(v) for v in p.get("conformal_gmr_thresholds_shape",
-                                                     (s, m, k)))
-                if cshape != (s, m, k) or c.size != s * m * k:
-                    raise FormatError(f"conformal_gmr_thresholds must have shape {[s, m, k]}, "
-                                      f"got {c.size} values with shape {list(cshape)}")
-                if not (c > 0).all():
-                    raise ValueError("conformal_gmr_thresholds must be positive")
-                self.conformal_gmr_thresholds = c.reshape(s, m, k)
+                self.conformal_gmr_thresholds = _threshold_array(
+                    p, "conformal_gmr_thresholds", (s, m, k))
         if "visual_knn" in self.experts:
             self.visual_knn_threshold = float(p["visual_knn_threshold"])
             self.visual_knn_alpha = float(p["visual_knn_alpha"])

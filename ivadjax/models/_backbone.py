@@ -160,15 +160,20 @@ def _apply_fn(name: str, size: int, module_kwargs=()):
     g = size // spec.patch_stride
 
     def apply(params, images_f32):
-        out = module.apply({"params": params["net"]}, images_f32)
-        if spec.kind == "vit":
-            tokens = out["tokens"]  # [B, h, w, C]
-            b, h, w, c = tokens.shape
-            return F.l2_normalize(tokens), F.token_global(tokens.reshape(b, h * w, c))
-        patches = F.multi_stage_patches(out["stages"], params["projection"], (g, g))
-        return patches, F.l2_normalize(out["pooled"])
+        return _descriptors(spec, module.apply({"params": params["net"]}, images_f32),
+                            params, g)
 
     return apply
+
+
+def _descriptors(spec, out, params, g: int):
+    """The network's outputs -> ``(patches, global)`` descriptors (both l2-normalised)."""
+    if spec.kind == "vit":
+        tokens = out["tokens"]  # [B, h, w, C]
+        b, h, w, c = tokens.shape
+        return F.l2_normalize(tokens), F.token_global(tokens.reshape(b, h * w, c))
+    patches = F.multi_stage_patches(out["stages"], params["projection"], (g, g))
+    return patches, F.l2_normalize(out["pooled"])
 
 
 @functools.lru_cache(maxsize=None)
@@ -220,13 +225,7 @@ def _extract_jit(name: str, size: int, module_kwargs, dtype: str):
 
     def extract(params, images_uint8):
         x = F.preprocess(images_uint8, size, spec.mean, spec.std)  # [B, S, S, 3] float32
-        out = net(params["net"], x)
-        if spec.kind == "vit":
-            tokens = out["tokens"]  # [B, h, w, C]
-            b, h, w, c = tokens.shape
-            return F.l2_normalize(tokens), F.token_global(tokens.reshape(b, h * w, c))
-        patches = F.multi_stage_patches(out["stages"], params["projection"], (g, g))
-        return patches, F.l2_normalize(out["pooled"])
+        return _descriptors(spec, net(params["net"], x), params, g)
 
     return jax.jit(extract)
 
