@@ -166,6 +166,16 @@ def is_vmapped(grid: Mapping) -> bool:
     return all(p in VMAPPED for p in grid)
 
 
+def _gate_defaults() -> dict:
+    """``train_gate``'s defaults of the swept values (what ``_point_values`` checks)."""
+    import inspect
+
+    from ivadjax import moe
+
+    params = inspect.signature(moe.train_gate).parameters
+    return {n: params[n].default for n in moe.SWEEPABLE if n != "key"}
+
+
 def _check_vmapped_values(grid: Mapping) -> None:
     from ivadjax.moe._gate import _point_values
 
@@ -178,9 +188,7 @@ def _check_vmapped_values(grid: Mapping) -> None:
                 if not isinstance(v, int) or v < 0:
                     raise ValueError(f"--grid {param}: seeds must be integers >= 0, got {v!r}")
                 continue
-            kw = dict(learning_rate=1e-2, weight_decay=0.0, init_alpha=1.0, early_weight=1.0,
-                      pos_weight=1.0, pre_onset_weight=1.0)
-            kw[name] = v
+            kw = {**_gate_defaults(), name: v}
             try:
                 _point_values(**kw)
             except ValueError as err:
