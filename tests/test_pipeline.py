@@ -151,6 +151,22 @@ def test_tradeoff_curve_moves_with_the_threshold(synthetic_fit):
     assert curve["recall"][0] >= curve["recall"][2]
 
 
+def test_curve_below_reads_step_functions_and_unreached_levels():
+    from ivadjax.pipeline._evaluate import curve_below
+
+    grid = [0.0, 0.1, 0.2]
+    a = {"event_delay": [0.3, 0.1], "false_alarms_per_normal": [0.0, 0.2]}
+    b = {"event_delay": [0.2], "false_alarms_per_normal": [0.1]}
+    # level 0.0: only a has a point (a wins); 0.1: a 0.3 vs b 0.2 (b); 0.2: a 0.1 vs 0.2 (a)
+    assert curve_below(a, b, grid=grid) == pytest.approx(2 / 3)
+    assert curve_below(b, a, grid=grid) == pytest.approx(1 / 3)
+    none = {"event_delay": [0.1], "false_alarms_per_normal": [0.9]}
+    assert np.isnan(curve_below(none, none, grid=grid))
+    # a NaN delay (nothing detected) is not an operating point
+    c = {"event_delay": [float("nan")], "false_alarms_per_normal": [0.0]}
+    assert curve_below(a, c, grid=grid) == 1.0
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("runs") / "box")

@@ -111,8 +111,9 @@ def curve_below(a: Mapping, b: Mapping, *, grid: Sequence[float] = None) -> floa
     """Share of false-alarm levels at which curve ``a``'s event delay is at most ``b``'s.
 
     Both curves are read as the lowest event delay reached at or under each level of
-    false alarms per normal episode (a step function); levels where either curve has
-    no point are skipped.
+    false alarms per normal episode (a step function). A level that only one curve
+    reaches at any of its thresholds counts for that curve (the other has no operating
+    point with so few false alarms); levels that neither reaches are skipped.
     """
     grid = np.linspace(0.0, 0.5, 26) if grid is None else np.asarray(grid)
 
@@ -124,8 +125,8 @@ def curve_below(a: Mapping, b: Mapping, *, grid: Sequence[float] = None) -> floa
     wins = total = 0
     for g in grid:
         da, db = best(a, g), best(b, g)
-        if da is None or db is None:
+        if da is None and db is None:
             continue
         total += 1
-        wins += da <= db + 1e-9
+        wins += db is None or (da is not None and da <= db + 1e-9)
     return wins / total if total else math.nan

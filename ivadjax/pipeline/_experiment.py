@@ -127,10 +127,16 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
                       "the fewest early false alarms")}
 
 
+#: The gate's probability thresholds on its trade-off curve (its whole range, so that
+#: its curve reaches as far toward many and toward no false alarms as the experts').
+GATE_TRADEOFF_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
+
+
 def _tradeoffs(scores, models, episodes, gate, window, scales):
-    """Trade-off curves on ``episodes``: the gate's probability threshold, one common
-    scale on every expert's threshold for winner-takes-all, and each expert alone
-    (experts whose decision is not a threshold keep it)."""
+    """Trade-off curves on ``episodes``: the gate's probability threshold
+    (``GATE_TRADEOFF_THRESHOLDS``), one common scale on every expert's threshold for
+    winner-takes-all, and each expert alone (experts whose decision is not a threshold
+    keep it)."""
     from ivadjax import moe
 
     def rescaled(s):
@@ -139,8 +145,8 @@ def _tradeoffs(scores, models, episodes, gate, window, scales):
     curves = {}
     if gate is not None:
         prob = np.asarray(fuse(scores, episodes, gate)["gate"].prob)
-        probs = np.clip(0.5 * np.asarray(scales), 1e-3, 0.999)
-        curves["gate"] = E.tradeoff_curve(lambda p: prob > p, probs, episodes, window=window)
+        curves["gate"] = E.tradeoff_curve(lambda p: prob > p, GATE_TRADEOFF_THRESHOLDS,
+                                          episodes, window=window)
     curves["wta"] = E.tradeoff_curve(
         lambda s: np.asarray(moe.winner_takes_all([o.output for o in rescaled(s).values()])[0]),
         scales, episodes, window=window)
@@ -287,7 +293,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    backbone_input_size: int = 224, backend: str = "auto",
                    task_overrides: Optional[Mapping] = None,
                    tradeoff_scales: Sequence[float] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25,
-                                                       1.5, 1.75, 2.0),
+                                                       1.5, 1.75, 2.0, 2.5, 3.0, 4.0, 6.0),
                    overwrite: bool = False, fit_fns: Optional[Mapping[str, Callable]] = None,
                    train_gate: Optional[Callable] = None, mcap_episodes: int = 0,
                    log: Callable = print) -> dict:
@@ -310,7 +316,9 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
         backbone, backbone_weights, backbone_input_size: the visual features.
         backend: simulation backend.
         task_overrides: keyword arguments of ``ivadjax.sim.make_task``.
-        tradeoff_scales: the threshold scales of the trade-off curves.
+        tradeoff_scales: the scales on every expert's threshold along the trade-off
+            curves of winner-takes-all and of each expert (the gate's curve moves its
+            probability threshold over ``GATE_TRADEOFF_THRESHOLDS``).
         overwrite: replace an existing run folder.
         fit_fns, train_gate: replacements of the experts' ``fit`` and of ``train_gate``
             (the command line passes the gin-configured ones).
