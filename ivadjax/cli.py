@@ -86,9 +86,14 @@ def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)], out,
                 args.overwrite, args.mcap)
-    print(f"run written to {out}/ (run.json, metrics.json, table.md, models/, plots/, "
-          "expert_outputs/, operative_config.gin, log.txt)")
+    print(f"run written to {out}/ ({_listing(out)})")
     return 0
+
+
+def _listing(folder: str) -> str:
+    """What a finished run folder holds, folders marked with a slash."""
+    names = sorted(os.listdir(folder))
+    return ", ".join(n + "/" if os.path.isdir(os.path.join(folder, n)) else n for n in names)
 
 
 def _cmd_eval(args) -> int:

@@ -72,7 +72,7 @@ def test_eval_rescores_a_saved_run(demo_dir, tmp_path):
     assert metrics["gate"]["episodes"] == 4
 
 
-def test_train_runs_a_config(tmp_path):
+def test_train_runs_a_config(tmp_path, capsys):
     cfg = tmp_path / "gmr_only.gin"
     cfg.write_text("include 'moe/base.gin'\n"
                    "run_experiment.experts = ('gmr',)\n"
@@ -82,6 +82,10 @@ def test_train_runs_a_config(tmp_path):
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["experts"] == ["gmr"] and manifest["gate_inputs"] == ["gmr_force",
                                                                           "gmr_distance"]
+    # the closing line names what the folder holds, no more
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    listed = last[last.index("(") + 1:last.rindex(")")].split(", ")
+    assert sorted(n.rstrip("/") for n in listed) == sorted(os.listdir(out))
 
 
 @pytest.mark.parametrize("args,message", [
