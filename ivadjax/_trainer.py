@@ -186,8 +186,7 @@ def _host_select(state, params, opt_state, losses, data, val_idx, *, loss_fn, st
                  sweep):
     fn = functools.partial(_select, data=data, val_idx=val_idx, loss_fn=loss_fn, static=static,
                            patience=patience)
-    return _sweepable(lambda s, p, o, l: fn(s, p, o, l), sweep, (0, 0, 0, 0))(
-        state, params, opt_state, losses)
+    return _sweepable(fn, sweep, (0, 0, 0, 0))(state, params, opt_state, losses)
 
 
 def _run_epoch_host(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
