@@ -125,7 +125,9 @@ def _cmd_eval_run(args) -> int:
     episodes = pipeline.simulate_splits(task, jax.random.key(args.seed),
                                         {"eval": args.episodes}, render=needs_frames)["eval"]
     res = pipeline.score_run(run, episodes)
-    metrics = pipeline.evaluate(res["preds"], episodes, window=run.manifest["window"])
+    # each method at the window chosen for it on validation (older runs: one window)
+    metrics = pipeline.evaluate(res["preds"], episodes,
+                                window=run.manifest.get("windows", run.manifest["window"]))
     os.makedirs(out, exist_ok=True)
     if args.mcap:
         metrics["mcap"] = [os.path.relpath(p, out) for p in pipeline.write_episode_mcaps(

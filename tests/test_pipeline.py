@@ -173,7 +173,8 @@ def tiny_run(tmp_path_factory):
     metrics = P.run_experiment(out, task="box_grasp", sizes=SIZES, experts=("gmr",),
                                expert_params={"gmr": {"num_components": 2}},
                                gate_params={"epochs": 4},
-                               gate_candidates={"early_weight": [1.0, 3.0]}, log=lambda m: None)
+                               gate_candidates={"early_weight": [1.0, 3.0]},
+                               window_candidates=[1, 4], log=lambda m: None)
     return out, metrics
 
 
@@ -191,8 +192,22 @@ def test_experiment_writes_a_complete_run(tiny_run):
         saved = json.load(f)
     assert saved["gate"]["f1"] == pytest.approx(metrics["gate"]["f1"])
     sel = saved["gate"]["selection"]
-    assert len(sel["candidates"]) == 2 and sel["chosen"]["early_weight"] in (1.0, 3.0)
+    # two trained gates, each tried at both windows
+    assert len(sel["candidates"]) == 4 and sel["chosen"]["early_weight"] in (1.0, 3.0)
     assert saved["generalisation"]["held_out"] == "missed_box"
+    # every method at its own window, chosen on validation; the run's is the gate's
+    windows = saved["windows"]
+    assert set(windows) == set(metrics["methods"]) and set(windows.values()) <= {1, 4}
+    with open(os.path.join(out, "run.json")) as f:
+        manifest = json.load(f)
+    assert windows["gate"] == sel["chosen"]["window"] == manifest["window"]
+    assert manifest["windows"] == windows
+    for m, ws in saved["window_selection"].items():
+        best = max(c["criterion"] for c in ws["candidates"])
+        chosen = next(c for c in ws["candidates"] if c["params"]["window"] == windows[m])
+        assert chosen["criterion"] >= best - 0.01, m
+    gen = saved["generalisation"]
+    assert gen["windows"]["gate_without_kind"] == gen["selection"]["window"]
     assert set(saved["profile_seconds"]) >= {"simulation", "gate training", "evaluation"}
 
 
@@ -214,7 +229,7 @@ def test_loaded_run_scores_new_episodes_identically(tiny_run):
     saved = P.load_expert_outputs(os.path.join(out, "expert_outputs", "test.npz"))
     np.testing.assert_array_equal(np.asarray(res["scores"]["gmr"].parts["gmr_force"].score),
                                   saved["part.gmr_force.score"])
-    again = P.evaluate(res["preds"], test, window=run.manifest["window"])
+    again = P.evaluate(res["preds"], test, window=run.manifest["windows"])
     assert list(again) == metrics["methods"]
     for m in metrics["methods"]:
         assert again[m]["f1"] == metrics[m]["f1"], m
@@ -269,6 +284,27 @@ def test_selection_rule_prefers_accuracy_then_earliness():
     assert _choose([row(0.90, 0.1, 3), row(0.90, 0.1, 1)]) == 1
     # no detection at all (NaN delay) counts as latest
     assert _choose([row(0.90, float("nan")), row(0.899, 0.5)]) == 1
+
+
+def test_each_method_gets_the_window_its_validation_decisions_favour():
+    from ivadjax.pipeline._experiment import select_windows
+
+    val = _synthetic(5, b=16)
+    label = np.asarray(val.label)
+    normal = ~label.any(axis=1)
+    flicker = label.copy()
+    flicker[np.ix_(normal, np.arange(3, 40, 6))] = True  # lone false frames, normal episodes
+    res = select_windows({"clean": label, "flicker": flicker}, val, [1, 3])
+    # exact decisions: the shortest filter adds no delay; lone false frames: a filter
+    # of 3 removes them, so it is more accurate
+    assert res["clean"]["chosen"] == 1 and res["flicker"]["chosen"] == 3
+    assert [c["params"]["window"] for c in res["flicker"]["candidates"]] == [1, 3]
+    f1 = {c["params"]["window"]: c["validation_f1"] for c in res["flicker"]["candidates"]}
+    assert f1[3] > f1[1]
+    with pytest.raises(ValueError, match="window_candidates"):
+        select_windows({"clean": label}, val, [0, 2])
+    with pytest.raises(ValueError, match="window names no window"):
+        P.evaluate({"clean": label, "flicker": flicker}, val, window={"clean": 1})
 
 
 def test_decision_threshold_is_chosen_on_validation(synthetic_fit):

@@ -17,7 +17,8 @@ Each stage is a plain function over typed results, testable on tiny episodes:
   compiled ``lax.scan`` epoch, early stopping on validation, orbax checkpoints that
   resume an interrupted run, and a vmapped form for sweeps.
 - ``run_experiment`` (``_experiment``): all of it for one task, into a run folder;
-  ``prepare_experiment`` its first stage (splits, expert fits, scores: ``Prepared``).
+  ``prepare_experiment`` its first stage (splits, expert fits, scores: ``Prepared``);
+  ``select_gate`` and ``select_windows``, the choices made on the validation split.
 - ``run_recording_experiment`` (``_recording``): the experts fitted on a recording's
   successful runs (MCAP or voraus-AD) and evaluated on the rest; ``write_episode_mcaps``
   and ``method_outputs`` write scored episodes to MCAP (``--mcap N``).
@@ -29,7 +30,7 @@ Sweeps over gin bindings drive these stages from above the config module:
 from ivadjax.pipeline._calibrate_run import calibrate_run, load_calibrated
 from ivadjax.pipeline._evaluate import METRIC_NAMES, evaluate, tradeoff_curve
 from ivadjax.pipeline._experiment import (DEFAULT_SIZES, Prepared, prepare_experiment,
-                                         run_experiment, select_gate)
+                                         run_experiment, select_gate, select_windows)
 from ivadjax.pipeline._experts import (DEFAULT_FEATURES, Context, ExpertScores, ExpertSpec,
                                        expert_names, get_expert, register_expert)
 from ivadjax.pipeline._fuse import fit_experts, fit_fusion, fuse, gate_inputs, score_experts
@@ -51,7 +52,7 @@ __all__ = [
     "METRIC_NAMES", "evaluate", "tradeoff_curve", "table_markdown",
     "Run", "save_run", "load_run", "score_run", "load_expert_outputs",
     "TrainConfig", "TrainState", "fit", "init_state", "make_optimizer",
-    "DEFAULT_SIZES", "run_experiment", "select_gate", "prepare_experiment", "Prepared",
+    "DEFAULT_SIZES", "run_experiment", "select_gate", "select_windows", "prepare_experiment", "Prepared",
     "calibrate_run", "load_calibrated", "run_patrol_study",
     "run_recording_experiment", "load_recording", "recording_splits", "write_sim_recording",
     "method_outputs", "mcap_selection", "write_episode_mcaps",

@@ -14,7 +14,7 @@ when its curve lies below the other's.
 from __future__ import annotations
 
 import math
-from typing import Mapping, Sequence
+from typing import Mapping, Sequence, Union
 
 import numpy as np
 
@@ -36,24 +36,25 @@ def filtered(pred, window: int, *, causal: bool = True) -> np.ndarray:
     return np.asarray(ev.majority_filter(np.asarray(pred, bool), window, causal=causal))
 
 
-def evaluate(preds: Mapping[str, np.ndarray], episodes: Episodes, *, window: int = 8,
-             offline_column: bool = True) -> dict:
+def evaluate(preds: Mapping[str, np.ndarray], episodes: Episodes, *,
+             window: Union[int, Mapping[str, int]] = 8, offline_column: bool = True) -> dict:
     """Frame metrics per method, overall and per anomaly kind.
 
     Args:
         preds: ``{method: [B, T] raw boolean decisions}``.
         episodes: the episodes they were made on (labels, anomaly kinds, ``dt``).
-        window: majority-filter window in frames (seed 002: 8).
+        window: majority-filter window in frames (seed 002: 8), or ``{method:
+            window}`` naming every method's own window.
         offline_column: also report the offline-filtered metrics under ``"offline"``.
 
     Returns:
-        ``{method: {metric: value, ..., "per_anomaly": {kind: {...}},
-        "offline": {...}}}``; headline values use the causal filter.
+        ``{method: {metric: value, ..., "window": frames, "per_anomaly": {kind:
+        {...}}, "offline": {...}}}``; headline values use the causal filter.
     """
     from ivadjax import eval as ev
 
     check_episodes(episodes)
-    window = check_positive_int("window", window)
+    windows = _windows(window, preds)
     label = np.asarray(episodes.label, bool)
     anomaly = np.asarray(episodes.anomaly)
     dt = float(episodes.dt)
@@ -62,8 +63,10 @@ def evaluate(preds: Mapping[str, np.ndarray], episodes: Episodes, *, window: int
         raw = np.asarray(raw, bool)
         if raw.shape != label.shape:
             raise ValueError(f"preds[{method!r}] must have shape {label.shape}, got {raw.shape}")
+        window = windows[method]
         f = filtered(raw, window, causal=True)
         res = ev.frame_metrics(f, label, dt=dt)
+        res["window"] = window
         res["per_anomaly"] = {
             kind: ev.frame_metrics(f[anomaly == a], label[anomaly == a], dt=dt)
             for a, kind in enumerate(episodes.anomaly_names) if (anomaly == a).any()}
@@ -71,6 +74,17 @@ def evaluate(preds: Mapping[str, np.ndarray], episodes: Episodes, *, window: int
             res["offline"] = ev.frame_metrics(filtered(raw, window, causal=False), label, dt=dt)
         out[method] = res
     return out
+
+
+def _windows(window, methods) -> dict:
+    """``{method: window}`` from one window or a mapping that names every method."""
+    if not isinstance(window, Mapping):
+        w = check_positive_int("window", window)
+        return {m: w for m in methods}
+    missing = [m for m in methods if m not in window]
+    if missing:
+        raise ValueError(f"window names no window for method(s) {missing}")
+    return {m: check_positive_int(f"window[{m!r}]", window[m]) for m in methods}
 
 
 def tradeoff_curve(decide, thresholds: Sequence[float], episodes: Episodes, *,

@@ -28,7 +28,7 @@ from ivadjax.pipeline._fuse import (fit_experts, fit_fusion, fuse, gate_inputs, 
 from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes
 
 __all__ = ["run_experiment", "prepare_experiment", "Prepared", "DEFAULT_SIZES",
-           "select_gate"]
+           "select_gate", "select_windows"]
 
 DEFAULT_SIZES = {"demos": 24, "calibration": 12, "stage_train": 1000, "gate_train": 2000,
                  "validation": 200, "test": 400}
@@ -74,29 +74,54 @@ def _choose(tried: Sequence[Mapping]) -> int:
     return min(near, key=key)
 
 
-def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
+_RULE = ("on the validation split: mean of F1 and F1@50 within "
+         f"{CRITERION_TOLERANCE} of the best, then the lowest event delay, then "
+         "the fewest early false alarms")
+
+
+def _tried(params: Mapping, res: Mapping) -> dict:
+    """One candidate's row of a selection: its settings and validation metrics."""
+    return {"params": dict(params), "validation_f1": res["f1"],
+            "validation_f1_at_50": res["f1_at_50"],
+            "validation_event_delay": res["event_delay"],
+            "validation_early_false_alarms": res["early_false_alarms"],
+            "criterion": _criterion(res)}
+
+
+def _check_windows(windows: Sequence[int]) -> tuple:
+    windows = tuple(windows)
+    if not windows:
+        raise ValueError("window_candidates must name at least one window")
+    return tuple(check_int("window_candidates", w, minimum=1) for w in windows)
+
+
+def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int = 8,
                 gate_params: Mapping, candidates: Mapping[str, Sequence],
-                train_gate: Optional[Callable] = None):
+                train_gate: Optional[Callable] = None,
+                windows: Optional[Sequence[int]] = None):
     """Trains one gate per candidate setting and keeps the best on validation.
 
     The candidates may include ``decision_threshold`` (the fused probability above
-    which the gate alarms): it needs no training, every trained gate is tried at
-    each value. The rule (:func:`_choose`): the most accurate on validation (mean
-    of F1 and F1@50 after the causal filter, within ``CRITERION_TOLERANCE``), then
-    the earliest (event delay), then the fewest early false alarms.
+    which the gate alarms); it and the majority-filter window (``windows``) need no
+    training: every trained gate is tried at each threshold and window. The rule
+    (:func:`_choose`): the most accurate on validation (mean of F1 and F1@50 after
+    the causal filter, within ``CRITERION_TOLERANCE``), then the earliest (event
+    delay), then the fewest early false alarms.
 
     Args:
         train_scores, train_ep: expert scores on the gate-training episodes.
         val_scores, val_ep: the same on the validation split (never the test split).
         key: PRNG key (the same for every candidate).
-        window: majority-filter window.
+        window: majority-filter window when ``windows`` is not given.
         gate_params: fixed keyword arguments of ``train_gate``.
         candidates: ``{parameter: [values]}``; every combination is tried.
         train_gate: replacement for ``ivadjax.moe.train_gate``.
+        windows: candidate majority-filter windows (frames, causal).
 
     Returns:
         ``(gate, history, selection)`` where ``selection`` lists each candidate's
-        validation metrics and names the chosen one.
+        validation metrics and names the chosen one; ``selection["chosen"]`` holds
+        the chosen ``decision_threshold`` and ``window`` with the trained settings.
     """
     candidates = dict(candidates)
     thresholds = [float(t) for t in candidates.pop("decision_threshold", [0.5])]
@@ -104,27 +129,48 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
         if not 0.0 < t < 1.0:
             raise ValueError(f"gate_candidates['decision_threshold'] values must be in (0, 1), "
                              f"got {t}")
+    windows = _check_windows((window,) if windows is None else windows)
     tried, gates = [], []
     for cand in _grid(candidates) or [{}]:
         gate, hist = fit_fusion(train_scores, train_ep, key=key, train_gate=train_gate,
                                 **{**dict(gate_params), **cand})
         prob = np.asarray(fuse(val_scores, val_ep, gate)["gate"].prob)
-        for thr in thresholds:
-            res = E.evaluate({"gate": prob > thr}, val_ep, window=window,
+        for thr, w in itertools.product(thresholds, windows):
+            res = E.evaluate({"gate": prob > thr}, val_ep, window=w,
                              offline_column=False)["gate"]
-            tried.append({"params": {**cand, "decision_threshold": thr},
-                          "validation_f1": res["f1"], "validation_f1_at_50": res["f1_at_50"],
-                          "validation_event_delay": res["event_delay"],
-                          "validation_early_false_alarms": res["early_false_alarms"],
-                          "criterion": _criterion(res)})
+            tried.append(_tried({**cand, "decision_threshold": thr, "window": w}, res))
             gates.append((gate, hist, thr))
     i = _choose(tried)
     gate, hist, thr = gates[i]
     return gate.replace(decision_threshold=thr), hist, {
-        "chosen": tried[i]["params"], "candidates": tried,
-        "criterion": ("on the validation split: mean of F1 and F1@50 within "
-                      f"{CRITERION_TOLERANCE} of the best, then the lowest event delay, then "
-                      "the fewest early false alarms")}
+        "chosen": tried[i]["params"], "candidates": tried, "criterion": _RULE}
+
+
+def select_windows(preds: Mapping[str, np.ndarray], episodes, windows: Sequence[int]) -> dict:
+    """The causal majority-filter window of each method, chosen on validation.
+
+    Each method's raw decisions on the validation split pass through the causal
+    filter at every candidate window; the window is chosen by the gate's rule
+    (:func:`_choose`: accuracy, then event delay, then early false alarms), so that
+    winner-takes-all and each expert get the same chance as the gate.
+
+    Args:
+        preds: ``{method: [B, T] raw boolean decisions}`` on the validation split.
+        episodes: the validation episodes.
+        windows: candidate windows in frames.
+
+    Returns:
+        ``{method: {"chosen": window, "candidates": [...], "criterion": rule}}``.
+    """
+    windows = _check_windows(windows)
+    out = {}
+    for m, pred in preds.items():
+        tried = [_tried({"window": w}, E.evaluate({m: pred}, episodes, window=w,
+                                                  offline_column=False)[m])
+                 for w in windows]
+        out[m] = {"chosen": tried[_choose(tried)]["params"]["window"], "candidates": tried,
+                  "criterion": _RULE}
+    return out
 
 
 #: The gate's probability thresholds on its trade-off curve (its whole range, so that
@@ -132,11 +178,11 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int,
 GATE_TRADEOFF_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 
 
-def _tradeoffs(scores, models, episodes, gate, window, scales):
+def _tradeoffs(scores, models, episodes, gate, windows, scales):
     """Trade-off curves on ``episodes``: the gate's probability threshold
     (``GATE_TRADEOFF_THRESHOLDS``), one common scale on every expert's threshold for
     winner-takes-all, and each expert alone (experts whose decision is not a threshold
-    keep it)."""
+    keep it); each method after the causal filter at its own window (``windows``)."""
     from ivadjax import moe
 
     def rescaled(s):
@@ -146,14 +192,14 @@ def _tradeoffs(scores, models, episodes, gate, window, scales):
     if gate is not None:
         prob = np.asarray(fuse(scores, episodes, gate)["gate"].prob)
         curves["gate"] = E.tradeoff_curve(lambda p: prob > p, GATE_TRADEOFF_THRESHOLDS,
-                                          episodes, window=window)
+                                          episodes, window=windows["gate"])
     curves["wta"] = E.tradeoff_curve(
         lambda s: np.asarray(moe.winner_takes_all([o.output for o in rescaled(s).values()])[0]),
-        scales, episodes, window=window)
+        scales, episodes, window=windows["wta"])
     for n in scores:
         if get_expert(n).calibrate is not None:
             curves[n] = E.tradeoff_curve(lambda s, n=n: np.asarray(rescaled(s)[n].output.pred),
-                                         scales, episodes, window=window)
+                                         scales, episodes, window=windows[n])
     return curves
 
 
@@ -288,7 +334,8 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    expert_params: Optional[Mapping[str, Mapping]] = None,
                    gate_params: Optional[Mapping] = None,
                    gate_candidates: Optional[Mapping[str, Sequence]] = None,
-                   window: int = 8, holdout: Optional[str] = "first",
+                   window: int = 8, window_candidates: Optional[Sequence[int]] = None,
+                   holdout: Optional[str] = "first",
                    backbone: str = "mobilenet_v2", backbone_weights: str = "imagenet",
                    backbone_input_size: int = 224, backend: str = "auto",
                    task_overrides: Optional[Mapping] = None,
@@ -311,8 +358,14 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
         gate_candidates: ``{train_gate parameter: [values]}`` chosen on the
             validation split (e.g. ``{"early_weight": [1.0, 3.0, 10.0]}``).
         window: majority-filter window in frames (causal for every headline metric).
+        window_candidates: if given, every method's causal filter window is chosen
+            from these on the validation split (the gate's jointly with its decision
+            threshold, :func:`select_gate`; the others by :func:`select_windows`)
+            instead of ``window``.
         holdout: the anomaly kind left out of every learned part for the
-            generalisation result (``"first"``: the task's first kind; ``None``: skip).
+            generalisation result (``"first"``: the task's first kind; ``None``: skip);
+            the gate's settings and the windows of that result are chosen again on
+            the validation episodes without that kind.
         backbone, backbone_weights, backbone_input_size: the visual features.
         backend: simulation backend.
         task_overrides: keyword arguments of ``ivadjax.sim.make_task``.
@@ -331,20 +384,35 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     """
     plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
     mcap_episodes = check_int("mcap_episodes", mcap_episodes, minimum=0)
+    if window_candidates is not None:
+        window_candidates = _check_windows(window_candidates)
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     clock = _Clock()
     prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
                     backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
                     backend=backend, fit_fns=fit_fns, clock=clock, log=log)
     return _finish(prep, tmp, out_dir, gate_params=gate_params,
-                   gate_candidates=gate_candidates, tradeoff_scales=tradeoff_scales,
+                   gate_candidates=gate_candidates, window_candidates=window_candidates,
+                   tradeoff_scales=tradeoff_scales,
                    expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
                    clock=clock, log=log, mcap_episodes=mcap_episodes)
 
 
+def _method_windows(preds, episodes, window, candidates, gate_window) -> tuple:
+    """``({method: window}, {method: selection})``: the gate's window as chosen with
+    it, every other method's chosen on ``episodes`` (validation) from ``candidates``,
+    or ``window`` for all when there are no candidates."""
+    if candidates is None:
+        return {m: window for m in preds}, {}
+    chosen = select_windows({m: p for m, p in preds.items() if m != "gate"}, episodes,
+                            candidates)
+    windows = {m: gate_window if m == "gate" else chosen[m]["chosen"] for m in preds}
+    return windows, chosen
+
+
 def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
             tradeoff_scales, expert_params, fit_fns, train_gate, clock, log,
-            mcap_episodes: int = 0) -> dict:
+            mcap_episodes: int = 0, window_candidates=None) -> dict:
     """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
     evaluation, generalisation, and the run folder."""
     task, seed, sizes, experts, window, held = (prep.task, prep.seed, prep.sizes, prep.experts,
@@ -354,17 +422,25 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
     gate, hist, selection = select_gate(
         scores["gate_train"], splits["gate_train"], scores["validation"], splits["validation"],
-        key=split_key(key, "gate"), window=window, gate_params=dict(gate_params or {}),
-        candidates=dict(gate_candidates or {}), train_gate=train_gate)
+        key=split_key(key, "gate"), window=window, windows=window_candidates,
+        gate_params=dict(gate_params or {}), candidates=dict(gate_candidates or {}),
+        train_gate=train_gate)
     clock.lap("gate training", tag)
 
-    test = splits["test"]
+    test, val = splits["test"], splits["validation"]
     calibrated, gate_wb = write_back(fitted, gate)
+    val_fused = method_preds(scores["validation"],
+                             rescore_experts(calibrated, scores["validation"], val), val, gate_wb)
+    windows, window_selection = _method_windows(val_fused["preds"], val, window,
+                                                window_candidates, selection["chosen"]["window"])
     test_cal = rescore_experts(calibrated, scores["test"], test)
     fused = method_preds(scores["test"], test_cal, test, gate_wb)
     trained = fuse(scores["test"], test, gate)["preds"]["gate"]
-    metrics = E.evaluate(fused["preds"], test, window=window)
+    metrics = E.evaluate(fused["preds"], test, window=windows)
     metrics["methods"] = list(fused["preds"])
+    metrics["windows"] = windows
+    if window_selection:
+        metrics["window_selection"] = window_selection
     metrics["gate"]["selection"] = selection
     metrics["gate"]["train_history"] = {
         "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}
@@ -373,15 +449,16 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     from ivadjax import moe
 
     metrics["gate"]["calibration"] = moe.gate_calibration(gate)
-    curves = _tradeoffs(scores["test"], fitted, test, gate, window, tradeoff_scales)
+    curves = _tradeoffs(scores["test"], fitted, test, gate, windows, tradeoff_scales)
     metrics["tradeoff"] = curves
     metrics["tradeoff_gate_below_wta"] = E.curve_below(curves["gate"], curves["wta"])
     clock.lap("evaluation", tag)
 
     if held is not None:
         metrics["generalisation"] = _generalisation(
-            splits, scores, fitted, experts, held, ctx, key, window, expert_params, fit_fns,
-            gate_params, selection["chosen"], train_gate)
+            splits, scores, fitted, experts, held, ctx, key, expert_params, fit_fns,
+            gate_params, train_gate, gate_candidates=dict(gate_candidates or {}),
+            window=window, window_candidates=window_candidates, wta_window=windows["wta"])
         clock.lap("generalisation", tag)
 
     os.makedirs(os.path.join(tmp, "plots"), exist_ok=True)
@@ -392,16 +469,16 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     _plots(tmp, test, fused, gate_inputs(scores["test"]))
     R.plot_tradeoff(os.path.join(tmp, "plots", "tradeoff.png"), curves, title=task)
     names = gate_inputs(scores["test"])
+    # the run's window is the deployed detector's: the gate's (export and runtime read it)
     _runs.save_run(tmp, task=task, experts=calibrated, handset=fitted, gate=gate_wb, context=ctx,
-                   backbone=prep.backbone,
-                   window=window, gate_inputs=names,
-                   extra={"seed": seed, "sizes": sizes, "holdout": held,
+                   backbone=prep.backbone, window=windows["gate"], gate_inputs=names,
+                   extra={"seed": seed, "sizes": sizes, "holdout": held, "windows": windows,
                           "gate_selection": selection["chosen"]})
     if mcap_episodes:
         from ivadjax.pipeline._recording import method_outputs, write_episode_mcaps
 
         paths = write_episode_mcaps(os.path.join(tmp, "mcap"), test,
-                                    method_outputs(fused, window=window), mcap_episodes)
+                                    method_outputs(fused, window=windows["gate"]), mcap_episodes)
         metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
     metrics["profile_seconds"] = dict(clock.seconds)
@@ -440,11 +517,14 @@ def _take_scores(scores, index) -> dict:
     return out
 
 
-def _generalisation(splits, scores, fitted, experts, held, ctx, key, window, expert_params,
-                    fit_fns, gate_params, chosen, train_gate):
+def _generalisation(splits, scores, fitted, experts, held, ctx, key, expert_params,
+                    fit_fns, gate_params, train_gate, *, gate_candidates, window,
+                    window_candidates, wta_window):
     """Every learned part refitted without the held-out kind; tested on that kind
     plus the normal test episodes. Experts fitted on normal data only are reused, and
-    so are their scores."""
+    so are their scores. The gate's settings (:func:`select_gate`) and the
+    refitted winner-takes-all's window are chosen again on the validation episodes
+    without the held-out kind, so that nothing chosen saw it."""
     learned = [n for n in experts
                if any(s not in ("demos", "calibration") for s in get_expert(n).splits)]
     keep = {s: np.flatnonzero(np.asarray(ep.anomaly) != ep.anomaly_names.index(held))
@@ -462,17 +542,24 @@ def _generalisation(splits, scores, fitted, experts, held, ctx, key, window, exp
         return {n: reused[n] if n in reused else new[n] for n in experts}
 
     tr = rescore("gate_train", sub["gate_train"], keep["gate_train"])
-    params = dict(chosen)
-    threshold = params.pop("decision_threshold", 0.5)
-    gate_h, _ = fit_fusion(tr, sub["gate_train"], key=split_key(key, "gate_holdout"),
-                           train_gate=train_gate, **{**dict(gate_params or {}), **params})
-    gate_h = gate_h.replace(decision_threshold=threshold)
+    va = rescore("validation", sub["validation"], keep["validation"])
+    gate_h, _, sel_h = select_gate(tr, sub["gate_train"], va, sub["validation"],
+                                   key=split_key(key, "gate_holdout"), window=window,
+                                   windows=window_candidates, gate_params=dict(gate_params or {}),
+                                   candidates=gate_candidates, train_gate=train_gate)
+    wta_h = window
+    if window_candidates is not None:
+        wta_h = select_windows({"wta": fuse(va, sub["validation"], None)["preds"]["wta"]},
+                               sub["validation"], window_candidates)["wta"]["chosen"]
     test = splits["test"]
     h = test.anomaly_names.index(held)
     sel = np.flatnonzero(np.isin(np.asarray(test.anomaly), [0, h]))
     test_sel = take_episodes(test, sel)
     unseen = fuse(rescore("test", test_sel, sel), test_sel, gate_h)["preds"]
     seen = {m: p[sel] for m, p in fuse(scores["test"], test, None)["preds"].items()}
+    windows = {"gate_without_kind": sel_h["chosen"]["window"], "wta_without_kind": wta_h,
+               "wta": wta_window}
     res = E.evaluate({"gate_without_kind": unseen["gate"], "wta_without_kind": unseen["wta"],
-                      "wta": seen["wta"]}, test_sel, window=window, offline_column=False)
-    return {"held_out": held, "test_episodes": int(sel.size), "refitted": learned, **res}
+                      "wta": seen["wta"]}, test_sel, window=windows, offline_column=False)
+    return {"held_out": held, "test_episodes": int(sel.size), "refitted": learned,
+            "selection": sel_h["chosen"], "windows": windows, **res}

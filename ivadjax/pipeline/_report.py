@@ -16,11 +16,12 @@ def table_markdown(metrics: Mapping[str, Mapping[str, Mapping[str, float]]]) -> 
 
     Columns: seed 002's accuracy, precision, recall, F1, F1@50 and first-alarm delay,
     then the event delay and the count of early false alarms (see
-    ``ivadjax.eval.frame_metrics``); all after the causal majority filter.
+    ``ivadjax.eval.frame_metrics``), and the window of the causal majority filter
+    that every value is taken after (``window`` of each method's metrics).
     """
     lines = ["| task | method | accuracy | precision | recall | F1 | F1@50 | delay [s] "
-             "| event delay [s] | early false alarms |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| event delay [s] | early false alarms | filter [frames] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     sec = lambda d: "n/a" if d is None or not math.isfinite(d) else f"{d:.2f}"  # noqa: E731
     for task, methods in metrics.items():
         for method, m in methods.items():
@@ -28,7 +29,7 @@ def table_markdown(metrics: Mapping[str, Mapping[str, Mapping[str, float]]]) -> 
                                                    "f1_at_50")]
             lines.append(f"| {task} | {method} | " + " | ".join(pct)
                          + f" | {sec(m['delay'])} | {sec(m.get('event_delay'))} "
-                         f"| {m.get('early_false_alarms', 'n/a')} |")
+                         f"| {m.get('early_false_alarms', 'n/a')} | {m.get('window', 'n/a')} |")
     return "\n".join(lines) + "\n"
 
 
