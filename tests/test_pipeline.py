@@ -261,6 +261,8 @@ def test_rescored_calibration_equals_scoring_again(synthetic_fit):
     (dict(holdout="spill"), "holdout must be one of"),
     (dict(experts=("gmr", "lidar")), "expert must be one of"),
     (dict(seed=1.5), "seed must be an integer"),
+    (dict(window_candidates=[4, 0]), "window_candidates must be >= 1"),
+    (dict(gate_tradeoff_thresholds=[0.5, 1.0]), "gate_tradeoff_thresholds must be"),
 ])
 def test_experiment_bad_arguments(tmp_path, kw, match):
     args = dict(task="box_grasp", sizes=SIZES, experts=("gmr",))

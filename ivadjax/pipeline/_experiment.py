@@ -178,9 +178,9 @@ def select_windows(preds: Mapping[str, np.ndarray], episodes, windows: Sequence[
 GATE_TRADEOFF_THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 
 
-def _tradeoffs(scores, models, episodes, gate, windows, scales):
-    """Trade-off curves on ``episodes``: the gate's probability threshold
-    (``GATE_TRADEOFF_THRESHOLDS``), one common scale on every expert's threshold for
+def _tradeoffs(scores, models, episodes, gate, windows, scales, gate_thresholds):
+    """Trade-off curves on ``episodes``: the gate's probability threshold over
+    ``gate_thresholds``, one common scale on every expert's threshold for
     winner-takes-all, and each expert alone (experts whose decision is not a threshold
     keep it); each method after the causal filter at its own window (``windows``)."""
     from ivadjax import moe
@@ -191,7 +191,7 @@ def _tradeoffs(scores, models, episodes, gate, windows, scales):
     curves = {}
     if gate is not None:
         prob = np.asarray(fuse(scores, episodes, gate)["gate"].prob)
-        curves["gate"] = E.tradeoff_curve(lambda p: prob > p, GATE_TRADEOFF_THRESHOLDS,
+        curves["gate"] = E.tradeoff_curve(lambda p: prob > p, gate_thresholds,
                                           episodes, window=windows["gate"])
     curves["wta"] = E.tradeoff_curve(
         lambda s: np.asarray(moe.winner_takes_all([o.output for o in rescaled(s).values()])[0]),
@@ -341,6 +341,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    task_overrides: Optional[Mapping] = None,
                    tradeoff_scales: Sequence[float] = (0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25,
                                                        1.5, 1.75, 2.0, 2.5, 3.0, 4.0, 6.0),
+                   gate_tradeoff_thresholds: Sequence[float] = GATE_TRADEOFF_THRESHOLDS,
                    overwrite: bool = False, fit_fns: Optional[Mapping[str, Callable]] = None,
                    train_gate: Optional[Callable] = None, mcap_episodes: int = 0,
                    log: Callable = print) -> dict:
@@ -371,7 +372,9 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
         task_overrides: keyword arguments of ``ivadjax.sim.make_task``.
         tradeoff_scales: the scales on every expert's threshold along the trade-off
             curves of winner-takes-all and of each expert (the gate's curve moves its
-            probability threshold over ``GATE_TRADEOFF_THRESHOLDS``).
+            probability threshold over ``gate_tradeoff_thresholds``).
+        gate_tradeoff_thresholds: the gate's probability thresholds along its
+            trade-off curve, each in (0, 1).
         overwrite: replace an existing run folder.
         fit_fns, train_gate: replacements of the experts' ``fit`` and of ``train_gate``
             (the command line passes the gin-configured ones).
@@ -386,6 +389,10 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     mcap_episodes = check_int("mcap_episodes", mcap_episodes, minimum=0)
     if window_candidates is not None:
         window_candidates = _check_windows(window_candidates)
+    gate_tradeoff_thresholds = tuple(float(t) for t in gate_tradeoff_thresholds)
+    if not gate_tradeoff_thresholds or not all(0.0 < t < 1.0 for t in gate_tradeoff_thresholds):
+        raise ValueError("gate_tradeoff_thresholds must be one or more values in (0, 1), got "
+                         f"{list(gate_tradeoff_thresholds)}")
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     clock = _Clock()
     prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
@@ -394,6 +401,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     return _finish(prep, tmp, out_dir, gate_params=gate_params,
                    gate_candidates=gate_candidates, window_candidates=window_candidates,
                    tradeoff_scales=tradeoff_scales,
+                   gate_tradeoff_thresholds=gate_tradeoff_thresholds,
                    expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
                    clock=clock, log=log, mcap_episodes=mcap_episodes)
 
@@ -412,7 +420,8 @@ def _method_windows(preds, episodes, window, candidates, gate_window) -> tuple:
 
 def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
             tradeoff_scales, expert_params, fit_fns, train_gate, clock, log,
-            mcap_episodes: int = 0, window_candidates=None) -> dict:
+            mcap_episodes: int = 0, window_candidates=None,
+            gate_tradeoff_thresholds=GATE_TRADEOFF_THRESHOLDS) -> dict:
     """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
     evaluation, generalisation, and the run folder."""
     task, seed, sizes, experts, window, held = (prep.task, prep.seed, prep.sizes, prep.experts,
@@ -449,7 +458,8 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     from ivadjax import moe
 
     metrics["gate"]["calibration"] = moe.gate_calibration(gate)
-    curves = _tradeoffs(scores["test"], fitted, test, gate, windows, tradeoff_scales)
+    curves = _tradeoffs(scores["test"], fitted, test, gate, windows, tradeoff_scales,
+                        gate_tradeoff_thresholds)
     metrics["tradeoff"] = curves
     metrics["tradeoff_gate_below_wta"] = E.curve_below(curves["gate"], curves["wta"])
     clock.lap("evaluation", tag)
