@@ -196,7 +196,7 @@ def test_experiment_writes_a_complete_run(tiny_run):
     assert len(sel["candidates"]) == 4 and sel["chosen"]["early_weight"] in (1.0, 3.0)
     assert saved["generalisation"]["held_out"] == "missed_box"
     # every method at its own window, chosen on validation; the run's is the gate's
-    windows = saved["windows"]
+    windows = {m: saved[m]["window"] for m in metrics["methods"]}
     assert set(windows) == set(metrics["methods"]) and set(windows.values()) <= {1, 4}
     with open(os.path.join(out, "run.json")) as f:
         manifest = json.load(f)
@@ -207,7 +207,7 @@ def test_experiment_writes_a_complete_run(tiny_run):
         chosen = next(c for c in ws["candidates"] if c["params"]["window"] == windows[m])
         assert chosen["criterion"] >= best - 0.01, m
     gen = saved["generalisation"]
-    assert gen["windows"]["gate_without_kind"] == gen["selection"]["window"]
+    assert gen["gate_without_kind"]["window"] == gen["selection"]["window"]
     assert set(saved["profile_seconds"]) >= {"simulation", "gate training", "evaluation"}
 
 

@@ -63,15 +63,15 @@ def evaluate(preds: Mapping[str, np.ndarray], episodes: Episodes, *,
         raw = np.asarray(raw, bool)
         if raw.shape != label.shape:
             raise ValueError(f"preds[{method!r}] must have shape {label.shape}, got {raw.shape}")
-        window = windows[method]
-        f = filtered(raw, window, causal=True)
+        w = windows[method]
+        f = filtered(raw, w, causal=True)
         res = ev.frame_metrics(f, label, dt=dt)
-        res["window"] = window
+        res["window"] = w
         res["per_anomaly"] = {
             kind: ev.frame_metrics(f[anomaly == a], label[anomaly == a], dt=dt)
             for a, kind in enumerate(episodes.anomaly_names) if (anomaly == a).any()}
         if offline_column:
-            res["offline"] = ev.frame_metrics(filtered(raw, window, causal=False), label, dt=dt)
+            res["offline"] = ev.frame_metrics(filtered(raw, w, causal=False), label, dt=dt)
         out[method] = res
     return out
 

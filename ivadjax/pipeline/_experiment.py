@@ -387,8 +387,9 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     """
     plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
     mcap_episodes = check_int("mcap_episodes", mcap_episodes, minimum=0)
-    if window_candidates is not None:
-        window_candidates = _check_windows(window_candidates)
+    # one candidate (``window``) when none are given: every choice below then keeps it
+    window_candidates = _check_windows((plan.window,) if window_candidates is None
+                                       else window_candidates)
     gate_tradeoff_thresholds = tuple(float(t) for t in gate_tradeoff_thresholds)
     if not gate_tradeoff_thresholds or not all(0.0 < t < 1.0 for t in gate_tradeoff_thresholds):
         raise ValueError("gate_tradeoff_thresholds must be one or more values in (0, 1), got "
@@ -406,12 +407,9 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    clock=clock, log=log, mcap_episodes=mcap_episodes)
 
 
-def _method_windows(preds, episodes, window, candidates, gate_window) -> tuple:
+def _method_windows(preds, episodes, candidates, gate_window) -> tuple:
     """``({method: window}, {method: selection})``: the gate's window as chosen with
-    it, every other method's chosen on ``episodes`` (validation) from ``candidates``,
-    or ``window`` for all when there are no candidates."""
-    if candidates is None:
-        return {m: window for m in preds}, {}
+    it, every other method's chosen on ``episodes`` (validation) from ``candidates``."""
     chosen = select_windows({m: p for m, p in preds.items() if m != "gate"}, episodes,
                             candidates)
     windows = {m: gate_window if m == "gate" else chosen[m]["chosen"] for m in preds}
@@ -420,18 +418,17 @@ def _method_windows(preds, episodes, window, candidates, gate_window) -> tuple:
 
 def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
             tradeoff_scales, expert_params, fit_fns, train_gate, clock, log,
-            mcap_episodes: int = 0, window_candidates=None,
+            window_candidates, mcap_episodes: int = 0,
             gate_tradeoff_thresholds=GATE_TRADEOFF_THRESHOLDS) -> dict:
     """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
     evaluation, generalisation, and the run folder."""
-    task, seed, sizes, experts, window, held = (prep.task, prep.seed, prep.sizes, prep.experts,
-                                                prep.window, prep.held)
+    task, seed, sizes, experts, held = prep.task, prep.seed, prep.sizes, prep.experts, prep.held
     key, splits, ctx, fitted, scores = (prep.key, prep.splits, prep.context, prep.fitted,
                                         prep.scores)
     tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
     gate, hist, selection = select_gate(
         scores["gate_train"], splits["gate_train"], scores["validation"], splits["validation"],
-        key=split_key(key, "gate"), window=window, windows=window_candidates,
+        key=split_key(key, "gate"), windows=window_candidates,
         gate_params=dict(gate_params or {}), candidates=dict(gate_candidates or {}),
         train_gate=train_gate)
     clock.lap("gate training", tag)
@@ -440,16 +437,14 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     calibrated, gate_wb = write_back(fitted, gate)
     val_fused = method_preds(scores["validation"],
                              rescore_experts(calibrated, scores["validation"], val), val, gate_wb)
-    windows, window_selection = _method_windows(val_fused["preds"], val, window,
-                                                window_candidates, selection["chosen"]["window"])
+    windows, window_selection = _method_windows(val_fused["preds"], val, window_candidates,
+                                                selection["chosen"]["window"])
     test_cal = rescore_experts(calibrated, scores["test"], test)
     fused = method_preds(scores["test"], test_cal, test, gate_wb)
     trained = fuse(scores["test"], test, gate)["preds"]["gate"]
     metrics = E.evaluate(fused["preds"], test, window=windows)
     metrics["methods"] = list(fused["preds"])
-    metrics["windows"] = windows
-    if window_selection:
-        metrics["window_selection"] = window_selection
+    metrics["window_selection"] = window_selection
     metrics["gate"]["selection"] = selection
     metrics["gate"]["train_history"] = {
         "best_epoch": hist["best_epoch"], "epochs": len(hist["val_loss"])}
@@ -468,7 +463,7 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
         metrics["generalisation"] = _generalisation(
             splits, scores, fitted, experts, held, ctx, key, expert_params, fit_fns,
             gate_params, train_gate, gate_candidates=dict(gate_candidates or {}),
-            window=window, window_candidates=window_candidates, wta_window=windows["wta"])
+            window_candidates=window_candidates, wta_window=windows["wta"])
         clock.lap("generalisation", tag)
 
     os.makedirs(os.path.join(tmp, "plots"), exist_ok=True)
@@ -528,8 +523,8 @@ def _take_scores(scores, index) -> dict:
 
 
 def _generalisation(splits, scores, fitted, experts, held, ctx, key, expert_params,
-                    fit_fns, gate_params, train_gate, *, gate_candidates, window,
-                    window_candidates, wta_window):
+                    fit_fns, gate_params, train_gate, *, gate_candidates, window_candidates,
+                    wta_window):
     """Every learned part refitted without the held-out kind; tested on that kind
     plus the normal test episodes. Experts fitted on normal data only are reused, and
     so are their scores. The gate's settings (:func:`select_gate`) and the
@@ -554,13 +549,11 @@ def _generalisation(splits, scores, fitted, experts, held, ctx, key, expert_para
     tr = rescore("gate_train", sub["gate_train"], keep["gate_train"])
     va = rescore("validation", sub["validation"], keep["validation"])
     gate_h, _, sel_h = select_gate(tr, sub["gate_train"], va, sub["validation"],
-                                   key=split_key(key, "gate_holdout"), window=window,
-                                   windows=window_candidates, gate_params=dict(gate_params or {}),
+                                   key=split_key(key, "gate_holdout"), windows=window_candidates,
+                                   gate_params=dict(gate_params or {}),
                                    candidates=gate_candidates, train_gate=train_gate)
-    wta_h = window
-    if window_candidates is not None:
-        wta_h = select_windows({"wta": fuse(va, sub["validation"], None)["preds"]["wta"]},
-                               sub["validation"], window_candidates)["wta"]["chosen"]
+    wta_h = select_windows({"wta": fuse(va, sub["validation"], None)["preds"]["wta"]},
+                           sub["validation"], window_candidates)["wta"]["chosen"]
     test = splits["test"]
     h = test.anomaly_names.index(held)
     sel = np.flatnonzero(np.isin(np.asarray(test.anomaly), [0, h]))
@@ -572,4 +565,4 @@ def _generalisation(splits, scores, fitted, experts, held, ctx, key, expert_para
     res = E.evaluate({"gate_without_kind": unseen["gate"], "wta_without_kind": unseen["wta"],
                       "wta": seen["wta"]}, test_sel, window=windows, offline_column=False)
     return {"held_out": held, "test_episodes": int(sel.size), "refitted": learned,
-            "selection": sel_h["chosen"], "windows": windows, **res}
+            "selection": sel_h["chosen"], **res}
