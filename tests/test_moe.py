@@ -177,11 +177,36 @@ def test_gate_loss_weighs_frames_by_onset_weights():
     p = np.clip(np.asarray(prob, np.float64), 1e-6, 1 - 1e-6)
     y = np.asarray(label, np.float64)
     bce = -(2.0 * y * np.log(p) + (1 - y) * np.log1p(-p))
-    for ew, pw in ((1.0, 1.0), (4.0, 0.0), (2.0, 0.5)):
+    flick = np.mean(np.diff(np.asarray(prob, np.float64), axis=1) ** 2)
+    assert flick > 0
+    for ew, pw, sw in ((1.0, 1.0, 0.0), (4.0, 0.0, 0.0), (2.0, 0.5, 3.0)):
         w = np.asarray(moe.onset_weights(label, 3, ew, pre_onset_weight=pw), np.float64)
-        hyper = {"early_weight": ew, "pos_weight": 2.0, "pre_onset_weight": pw}
+        hyper = {"early_weight": ew, "pos_weight": 2.0, "pre_onset_weight": pw,
+                 "smooth_weight": sw}
         got = float(G._gate_loss(params, su.data, idx, su.static, hyper))
-        np.testing.assert_allclose(got, np.sum(bce * w) / np.sum(w), rtol=2e-5)
+        np.testing.assert_allclose(got, np.sum(bce * w) / np.sum(w) + sw * flick, rtol=2e-5)
+
+
+def test_flicker_is_the_mean_squared_frame_to_frame_change():
+    p = np.array([[0.0, 1.0, 0.0, 1.0], [0.2, 0.2, 0.2, 0.8]])
+    # per episode: 1 + 1 + 1 and 0 + 0 + 0.36, over 2 x 3 frame pairs
+    np.testing.assert_allclose(float(moe.flicker(p)), (3.0 + 0.36) / 6, rtol=1e-6)
+    assert float(moe.flicker(np.ones((2, 5)))) == 0.0
+    assert float(moe.flicker(np.ones((2, 1)))) == 0.0  # one frame: nothing to change
+
+
+def test_smooth_weight_makes_the_gate_flicker_less():
+    """Trained on noisy experts, the gate with the flicker penalty changes its fused
+    probability less from frame to frame than the same gate without it."""
+    eps, label, phase, skill = synthetic(7, b=24, t=40)
+    noisy = eps * np.random.default_rng(0).lognormal(0.0, 0.6, eps.shape).astype(np.float32)
+    kw = dict(key=jax.random.key(0), expert_names=("a", "b"), num_skills=1, epochs=30,
+              batch_size=8, patience=30)
+    flick = {}
+    for sw in (0.0, 10.0):
+        g, _ = moe.train_gate(noisy, label, phase, skill, smooth_weight=sw, **kw)
+        flick[sw] = float(moe.flicker(moe.gate_predict(g, noisy, phase, skill).prob))
+    assert flick[10.0] < 0.5 * flick[0.0], flick
 
 
 # ----------------------------------------------------------------------------- argument checks
@@ -263,6 +288,7 @@ def _train(**over):
     ("pos_weight", lambda: _train(pos_weight=float("nan"))),
     ("early_frames", lambda: _train(early_frames=-1)),
     ("early_weight", lambda: _train(early_weight=0.0)),
+    ("smooth_weight", lambda: _train(smooth_weight=-1.0)),
     ("skill", lambda: moe.train_gate(*_EPS_IN[:3], _EPS_IN[3].astype(np.float32), **_GATE_KW)),
     ("label", lambda: moe.train_gate(_EPS_IN[0], _EPS_IN[1][:, :3], *_EPS_IN[2:], **_GATE_KW)),
     ("gate", lambda: moe.gate_predict(None, _EPS_IN[0], _EPS_IN[2], _EPS_IN[3])),
@@ -362,7 +388,8 @@ def test_gate_sweep_equals_sequential_training():
     kw = dict(expert_names=("a", "b"), num_skills=1, epochs=6, batch_size=4)
     points = [dict(key=jax.random.key(1), learning_rate=1e-2, init_alpha=2.0, early_weight=3.0),
               dict(key=jax.random.key(2), learning_rate=3e-2, init_alpha=1.0, early_weight=1.0),
-              dict(key=jax.random.key(1), learning_rate=3e-3, init_alpha=4.0, early_weight=10.0)]
+              dict(key=jax.random.key(1), learning_rate=3e-3, init_alpha=4.0, early_weight=10.0,
+                   smooth_weight=2.0)]
     swept = moe.train_gate_sweep(eps, label, phase, skill, points=points, **kw)
     for pt, (g_sw, h_sw) in zip(points, swept):
         g_seq, h_seq = moe.train_gate(eps, label, phase, skill, **kw, **pt)

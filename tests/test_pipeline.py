@@ -315,7 +315,7 @@ def test_decision_threshold_is_chosen_on_validation(synthetic_fit):
     splits, fitted, scores, _ = synthetic_fit
     val = P.score_experts(fitted, splits["validation"], CTX)
     gate, _, sel = select_gate(scores["gate_train"], splits["gate_train"], val,
-                               splits["validation"], key=jax.random.key(1), window=4,
+                               splits["validation"], key=jax.random.key(1), windows=[4],
                                gate_params={"epochs": 10},
                                candidates={"decision_threshold": [0.3, 0.5]})
     assert [c["params"]["decision_threshold"] for c in sel["candidates"]] == [0.3, 0.5]
@@ -325,5 +325,5 @@ def test_decision_threshold_is_chosen_on_validation(synthetic_fit):
                                   prob > gate.decision_threshold)
     with pytest.raises(ValueError, match="decision_threshold"):
         select_gate(scores["gate_train"], splits["gate_train"], val, splits["validation"],
-                    key=jax.random.key(1), window=4, gate_params={"epochs": 1},
+                    key=jax.random.key(1), windows=[4], gate_params={"epochs": 1},
                     candidates={"decision_threshold": [1.5]})

@@ -20,9 +20,9 @@ Experts import neither the fusion nor the gate modules.
 from ivadjax._types import ExpertOutput
 from ivadjax.moe._frames import abstain_before_first_frame, has_frame, hold_frames
 from ivadjax.moe._fusion import stack_outputs, winner_takes_all
-from ivadjax.moe._gate import (SWEEPABLE, Gate, GateOutput, GateStream, gate_calibration,
-                               gate_predict, gate_stream_init, gate_stream_step, onset_weights,
-                               train_gate, train_gate_sweep)
+from ivadjax.moe._gate import (SWEEPABLE, Gate, GateOutput, GateStream, flicker,
+                               gate_calibration, gate_predict, gate_stream_init,
+                               gate_stream_step, onset_weights, train_gate, train_gate_sweep)
 from ivadjax.moe._gate_net import CausalGateNet
 from ivadjax.moe._stage import (STAGES, StageClassifier, StageModel, stage_classifier_apply,
                                 stage_classifier_init, stage_preprocess)
@@ -34,7 +34,7 @@ __all__ = [
     "ExpertOutput",
     "winner_takes_all", "stack_outputs",
     "Gate", "GateOutput", "train_gate", "train_gate_sweep", "SWEEPABLE", "gate_predict",
-    "gate_calibration", "onset_weights",
+    "gate_calibration", "onset_weights", "flicker",
     "GateStream", "gate_stream_init", "gate_stream_step", "CausalGateNet",
     "VisualKNN", "fit_visual_knn", "visual_knn_detect",
     "StageExpert", "fit_stage_expert", "stage_expert_detect", "stage_output",

@@ -46,7 +46,7 @@ from ivadjax._trainer import TrainConfig, fit, init_state
 from ivadjax.moe._gate_net import CausalGateNet
 
 __all__ = ["Gate", "GateOutput", "GateStream", "train_gate", "train_gate_sweep", "SWEEPABLE",
-           "gate_predict", "gate_calibration", "onset_weights", "gate_stream_init",
+           "gate_predict", "gate_calibration", "onset_weights", "flicker", "gate_stream_init",
            "gate_stream_step"]
 
 _EPS = 1e-6
@@ -218,8 +218,23 @@ def _pre_onset_mask(label):
     return t < onset
 
 
+def flicker(prob) -> jax.Array:
+    """Mean squared change of the fused probability from one frame to the next.
+
+    ``mean_t (p(t) - p(t-1))^2`` over the frames ``t >= 1`` of ``prob [B, T]``. A gate
+    whose decision flips inside an anomaly needs a long majority filter to hold its
+    alarm, and a long filter delays the alarm; penalising the flicker in training lets
+    a shorter filter suffice. One clean rise at an onset costs at most 1 per episode.
+    """
+    prob = jnp.asarray(prob)
+    if prob.shape[-1] < 2:
+        return jnp.zeros((), prob.dtype)
+    return jnp.mean(jnp.square(jnp.diff(prob, axis=-1)))
+
+
 def _gate_loss(params, data, idx, static, hyper):
-    """Weighted frame-wise BCE of the fused probability over episodes ``idx``."""
+    """Weighted frame-wise BCE of the fused probability over episodes ``idx``, plus
+    ``smooth_weight`` times its :func:`flicker`."""
     eps, group, phase, skill, label, early, pre = data
     e, hidden, kernel, layers, num_skills, alpha_index = static
     net = CausalGateNet(num_experts=e, hidden=hidden, kernel=kernel, layers=layers)
@@ -227,7 +242,8 @@ def _gate_loss(params, data, idx, static, hyper):
                           alpha_index)
     weight = _frame_weights(early[idx], pre[idx], hyper["early_weight"],
                             hyper["pre_onset_weight"])
-    return _bce(prob, label[idx], weight, hyper["pos_weight"])
+    return (_bce(prob, label[idx], weight, hyper["pos_weight"])
+            + hyper["smooth_weight"] * flicker(prob))
 
 
 def _decay_mask(params):
@@ -295,14 +311,15 @@ def _setup(eps, label, phase, skill, groups, num_groups, alpha_index, *, expert_
 
 
 def _point(su: _Setup, key, learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
-           pre_onset_weight):
+           pre_onset_weight, smooth_weight):
     """Trainer state and epoch key of one training run (vmappable over its values)."""
     k_init, k_epochs = jax.random.split(key)
     params = _init_params(k_init, su.net, len(su.names), max(su.num_groups),
                           len(set(su.alpha_index)), su.num_skills, init_alpha)
     hyper = {"early_weight": jnp.asarray(early_weight, jnp.float32),
              "pos_weight": jnp.asarray(pos_weight, jnp.float32),
-             "pre_onset_weight": jnp.asarray(pre_onset_weight, jnp.float32)}
+             "pre_onset_weight": jnp.asarray(pre_onset_weight, jnp.float32),
+             "smooth_weight": jnp.asarray(smooth_weight, jnp.float32)}
     return init_state(params, learning_rate, weight_decay, _decay_mask, hyper), k_epochs
 
 
@@ -326,7 +343,8 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
                learning_rate: float = 1e-2, val_fraction: float = 0.2, patience: int = 20,
                hidden: int = 16, kernel: int = 4, layers: int = 2, init_alpha: float = 2.0,
                pos_weight: float = 1.0, early_frames: int = 10, early_weight: float = 3.0,
-               pre_onset_weight: float = 1.0, weight_decay: float = 1e-4,
+               pre_onset_weight: float = 1.0, smooth_weight: float = 0.0,
+               weight_decay: float = 1e-4,
                checkpoint_dir: str = None, progress: str = None):
     """Trains the gate and the experts' calibration on labelled episodes.
 
@@ -358,6 +376,9 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
             coming failure (a box that is out of place before the grasp misses it);
             an alarm that starts there and lasts into the anomaly is an early
             detection, one that ends before it an early false alarm.
+        smooth_weight: weight of the fused probability's :func:`flicker` in the loss
+            (0 = off). Above 0 the gate learns decisions that hold from frame to
+            frame, so that a shorter majority filter, and an earlier alarm, suffice.
         checkpoint_dir: write resumable checkpoints there (and resume from them).
         progress: label of a progress bar over epochs.
 
@@ -371,7 +392,7 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
                 batch_size=batch_size, val_fraction=val_fraction, patience=patience,
                 hidden=hidden, kernel=kernel, layers=layers, early_frames=early_frames)
     vals = _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
-                         pre_onset_weight)
+                         pre_onset_weight, smooth_weight)
     state, k_epochs = _point(su, key, *vals)
     state, hist = fit(_gate_loss, state, su.data, key=k_epochs, train_idx=su.train_idx,
                       val_idx=su.val_idx, config=su.config, static=su.static,
@@ -380,18 +401,19 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
 
 
 def _point_values(learning_rate, weight_decay, init_alpha, early_weight, pos_weight,
-                  pre_onset_weight):
+                  pre_onset_weight, smooth_weight):
     return (check_range("learning_rate", learning_rate, low=0.0, low_open=True),
             check_range("weight_decay", weight_decay, low=0.0),
             check_range("init_alpha", init_alpha, low=0.0, low_open=True),
             check_range("early_weight", early_weight, low=0.0, low_open=True),
             check_range("pos_weight", pos_weight, low=0.0, low_open=True),
-            check_range("pre_onset_weight", pre_onset_weight, low=0.0))
+            check_range("pre_onset_weight", pre_onset_weight, low=0.0),
+            check_range("smooth_weight", smooth_weight, low=0.0))
 
 
 #: ``train_gate`` arguments that ``train_gate_sweep`` takes one value per point of.
 SWEEPABLE = ("key", "learning_rate", "weight_decay", "init_alpha", "early_weight", "pos_weight",
-             "pre_onset_weight")
+             "pre_onset_weight", "smooth_weight")
 
 
 def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwargs):
@@ -441,7 +463,7 @@ def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwar
         keys.append(check_key(f"points[{i}].key", k))
         vals.append(_point_values(get("learning_rate"), get("weight_decay"), get("init_alpha"),
                                   get("early_weight"), get("pos_weight"),
-                                  get("pre_onset_weight")))
+                                  get("pre_onset_weight"), get("smooth_weight")))
     cols = [jnp.asarray(c, jnp.float32) for c in zip(*vals)]
     states, k_epochs = jax.vmap(lambda k, *v: _point(su, k, *v))(jnp.stack(keys), *cols)
     states, hist = fit(_gate_loss, states, su.data, key=k_epochs, train_idx=su.train_idx,

@@ -95,10 +95,9 @@ def _check_windows(windows: Sequence[int]) -> tuple:
     return tuple(check_int("window_candidates", w, minimum=1) for w in windows)
 
 
-def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int = 8,
+def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, windows: Sequence[int],
                 gate_params: Mapping, candidates: Mapping[str, Sequence],
-                train_gate: Optional[Callable] = None,
-                windows: Optional[Sequence[int]] = None):
+                train_gate: Optional[Callable] = None):
     """Trains one gate per candidate setting and keeps the best on validation.
 
     The candidates may include ``decision_threshold`` (the fused probability above
@@ -112,11 +111,10 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int 
         train_scores, train_ep: expert scores on the gate-training episodes.
         val_scores, val_ep: the same on the validation split (never the test split).
         key: PRNG key (the same for every candidate).
-        window: majority-filter window when ``windows`` is not given.
+        windows: candidate causal majority-filter windows (frames).
         gate_params: fixed keyword arguments of ``train_gate``.
         candidates: ``{parameter: [values]}``; every combination is tried.
         train_gate: replacement for ``ivadjax.moe.train_gate``.
-        windows: candidate majority-filter windows (frames, causal).
 
     Returns:
         ``(gate, history, selection)`` where ``selection`` lists each candidate's
@@ -129,7 +127,7 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, window: int 
         if not 0.0 < t < 1.0:
             raise ValueError(f"gate_candidates['decision_threshold'] values must be in (0, 1), "
                              f"got {t}")
-    windows = _check_windows((window,) if windows is None else windows)
+    windows = _check_windows(windows)
     tried, gates = [], []
     for cand in _grid(candidates) or [{}]:
         gate, hist = fit_fusion(train_scores, train_ep, key=key, train_gate=train_gate,
