@@ -20,7 +20,6 @@ shuffling key is ``fold_in(key, epoch)``, independent of where a run started).
 from __future__ import annotations
 
 import functools
-import math
 import os
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -107,10 +106,19 @@ def init_state(params, learning_rate, weight_decay, decay_mask=None, hyper=None)
                       hyper=hyper)
 
 
-def _batches(state: TrainState, key, train_idx, *, n_batches, batch_size):
-    """``[n_batches, batch_size]`` example indices of this epoch (shuffled)."""
+def _batches(state: TrainState, key, train_idx, *, n_batches, batch_size, mesh=None):
+    """``[n_batches, batch_size]`` example indices of this epoch (shuffled); with a
+    ``mesh``, each minibatch split over its devices (data parallel: the loss and its
+    gradient are then computed per device on its share and summed across devices)."""
     perm = jax.random.permutation(jax.random.fold_in(key, state.epoch), train_idx)
-    return perm[: n_batches * batch_size].reshape(n_batches, batch_size)
+    batches = perm[: n_batches * batch_size].reshape(n_batches, batch_size)
+    if mesh is None:
+        return batches
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from ivadjax._mesh import AXIS
+
+    return jax.lax.with_sharding_constraint(batches, NamedSharding(mesh, P(None, AXIS)))
 
 
 def _step(carry, idx, *, data, hyper, loss_fn, static, decay_mask):
@@ -139,9 +147,10 @@ def _select(state: TrainState, params, opt_state, losses, data, val_idx, *, loss
 
 
 def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
-           batch_size, patience, decay_mask):
+           batch_size, patience, decay_mask, mesh=None):
     """One epoch for one sweep point: shuffled minibatch steps, validation, selection."""
-    batches = _batches(state, key, train_idx, n_batches=n_batches, batch_size=batch_size)
+    batches = _batches(state, key, train_idx, n_batches=n_batches, batch_size=batch_size,
+                       mesh=mesh)
     step = functools.partial(_step, data=data, hyper=state.hyper, loss_fn=loss_fn,
                              static=static, decay_mask=decay_mask)
     (params, opt_state), losses = jax.lax.scan(step, (state.params, state.opt_state), batches)
@@ -150,11 +159,12 @@ def _epoch(state: TrainState, key, data, train_idx, val_idx, *, loss_fn, static,
 
 
 @functools.partial(jax.jit, static_argnames=("loss_fn", "static", "n_batches", "batch_size",
-                                             "patience", "decay_mask", "sweep"))
+                                             "patience", "decay_mask", "sweep", "mesh"))
 def _run_epoch(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches, batch_size,
-               patience, decay_mask, sweep):
+               patience, decay_mask, sweep, mesh=None):
     fn = functools.partial(_epoch, loss_fn=loss_fn, static=static, n_batches=n_batches,
-                           batch_size=batch_size, patience=patience, decay_mask=decay_mask)
+                           batch_size=batch_size, patience=patience, decay_mask=decay_mask,
+                           mesh=mesh)
     if sweep:  # one program over the sweep axis of state and key; data is shared
         fn = jax.vmap(fn, in_axes=(0, 0, None, None, None))
     return fn(state, key, data, train_idx, val_idx)
@@ -164,9 +174,9 @@ def _sweepable(fn, sweep, in_axes):
     return jax.vmap(fn, in_axes=in_axes) if sweep else fn
 
 
-@functools.partial(jax.jit, static_argnames=("n_batches", "batch_size", "sweep"))
-def _host_batches(state, key, train_idx, *, n_batches, batch_size, sweep):
-    fn = functools.partial(_batches, n_batches=n_batches, batch_size=batch_size)
+@functools.partial(jax.jit, static_argnames=("n_batches", "batch_size", "sweep", "mesh"))
+def _host_batches(state, key, train_idx, *, n_batches, batch_size, sweep, mesh=None):
+    fn = functools.partial(_batches, n_batches=n_batches, batch_size=batch_size, mesh=mesh)
     return _sweepable(fn, sweep, (0, 0, None))(state, key, train_idx)
 
 
@@ -190,10 +200,10 @@ def _host_select(state, params, opt_state, losses, data, val_idx, *, loss_fn, st
 
 
 def _run_epoch_host(state, key, data, train_idx, val_idx, *, loss_fn, static, n_batches,
-                    batch_size, patience, decay_mask, sweep):
+                    batch_size, patience, decay_mask, sweep, mesh=None):
     """:func:`_run_epoch` with the minibatch steps called one by one from the host."""
     batches = _host_batches(state, key, train_idx, n_batches=n_batches, batch_size=batch_size,
-                            sweep=sweep)
+                            sweep=sweep, mesh=mesh)
     params = jax.tree.map(jnp.copy, state.params)
     opt_state = jax.tree.map(jnp.copy, state.opt_state)
     losses = []
@@ -247,7 +257,7 @@ def _restore(manager, state, epochs, sweep_shape):
 def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         config: TrainConfig = TrainConfig(), static=None, decay_mask=None,
         checkpoint_dir: Optional[str] = None, progress: Optional[str] = None,
-        on_epoch: Optional[Callable[[int, np.ndarray], None]] = None):
+        on_epoch: Optional[Callable[[int, np.ndarray], None]] = None, mesh=None):
     """Minibatch training with early stopping on a validation split.
 
     Args:
@@ -268,6 +278,11 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         checkpoint_dir: resume from / write orbax checkpoints in this folder.
         progress: label of a tqdm progress bar over epochs (``None``: no bar).
         on_epoch: called after every epoch with ``(epoch, val_loss)`` on the host.
+        mesh: data-parallel training over the devices of this mesh
+            (``ivadjax.parallel.make_mesh``): parameters and data are replicated, each
+            minibatch is split over the devices (the batch size must be a multiple of
+            their number), and the gradients are summed across them. The result
+            equals the single-device training up to float32 summation order.
 
     Returns:
         ``(state, history)``: the final ``TrainState`` (``best_params`` is the
@@ -297,7 +312,15 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         check_key("key", key)
     static_kw = dict(loss_fn=loss_fn, static=static, n_batches=max(1, train_idx.size // batch_size),
                      batch_size=batch_size, patience=int(config.patience),
-                     decay_mask=decay_mask, sweep=bool(sweep_shape))
+                     decay_mask=decay_mask, sweep=bool(sweep_shape), mesh=mesh)
+    if mesh is not None:
+        from ivadjax._mesh import mesh_size, replicate
+
+        n_dev = mesh_size(mesh)
+        if batch_size % n_dev:
+            raise ValueError(f"config.batch_size ({batch_size}) must be a multiple of the "
+                             f"mesh's {n_dev} devices for data-parallel training")
+        data = replicate(data, mesh)
     history = (np.full(sweep_shape + (epochs,), np.nan, np.float32),
                np.full(sweep_shape + (epochs,), np.nan, np.float32))
     manager = _checkpoint_manager(checkpoint_dir) if checkpoint_dir else None
@@ -306,6 +329,8 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         if restored is not None:
             state, history = restored
     tr, va = jnp.asarray(train_idx), jnp.asarray(val_idx)
+    if mesh is not None:
+        state, tr, va = replicate((state, tr, va), mesh)
     run_epoch = _run_epoch_host if config.host_loop else _run_epoch
     start = int(np.max(np.asarray(state.epoch)))
     bar = None

@@ -277,18 +277,28 @@ def _moments(feats: jax.Array, resp: jax.Array, reg_covar, covariance_type: str)
         ``E_k[x_d^2]`` is about ``eps log2(N)`` of it) or a factor that is not
         positive definite (e.g. a few points in many dims).
     """
-    k = resp.shape[1]
-    d = _num_dims(feats.shape[-1])
-    p = d * (d + 1) // 2
+    return _moments_from_stats(_moment_stats(feats, resp), reg_covar, covariance_type)
+
+
+def _moment_stats(feats: jax.Array, resp: jax.Array) -> jax.Array:
+    """``[K, F]`` sufficient statistics ``sum_n r_nk [x_n x_n^T (upper), x_n, 1]``: sums
+    over samples, so that the statistics of sample blocks add (``ivadjax.parallel``)."""
     # Full float32 products: on GPUs the default precision of a float32 GEMM is TF32
     # (10-bit mantissa), far too coarse for second moments.
     stats = jax.lax.dot_general(resp, feats, (((2,), (1,)), ((0,), (0,))),
                                 precision=jax.lax.Precision.HIGHEST)  # [C, K, F]
-    stats = jnp.sum(stats, axis=0)  # [K, F]
+    return jnp.sum(stats, axis=0)  # [K, F]
+
+
+def _moments_from_stats(stats: jax.Array, reg_covar, covariance_type: str):
+    """:func:`_moments` from the summed statistics ``[K, F]`` of :func:`_moment_stats`."""
+    k = stats.shape[0]
+    d = _num_dims(stats.shape[-1])
+    p = d * (d + 1) // 2
     nk = stats[:, -1] + _NK_FLOOR
     means = stats[:, p:p + d] / nk[:, None]
     i, j = np.triu_indices(d)
-    second = jnp.zeros((k, d, d), feats.dtype).at[:, i, j].set(stats[:, :p] / nk[:, None])
+    second = jnp.zeros((k, d, d), stats.dtype).at[:, i, j].set(stats[:, :p] / nk[:, None])
     second = second + jnp.swapaxes(jnp.triu(second, 1), 1, 2)
     cov = _regularise(second - means[:, :, None] * means[:, None, :], reg_covar,
                       covariance_type)
@@ -512,6 +522,16 @@ def fit_gmm(x, num_components: int, *, key, covariance_type: str = "full",
         >>> gmm.means.shape
         (2, 2)
     """
+    x, w, k, max_iter, tol, reg_covar, fixed = _checked(
+        x, num_components, key=key, covariance_type=covariance_type, max_iter=max_iter,
+        tol=tol, reg_covar=reg_covar, init=init, weights=weights)
+    return _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
+                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x))
+
+
+def _checked(x, num_components, *, key, covariance_type, max_iter, tol, reg_covar, init,
+             weights):
+    """``fit_gmm``'s argument checks: ``(x, w, k, max_iter, tol, reg_covar, fixed)``."""
     k = check_positive_int("num_components", num_components)
     max_iter = check_positive_int("max_iter", max_iter)
     check_choice("covariance_type", covariance_type, COVARIANCE_TYPES)
@@ -543,10 +563,7 @@ def fit_gmm(x, num_components: int, *, key, covariance_type: str = "full",
                                        and float(value) >= 0):
             raise ValueError(f"{name} must be a finite scalar >= 0, got {value!r}")
     fixed = is_concrete(tol) and np.ndim(tol) == 0 and float(tol) == 0.0
-    tol = jnp.asarray(tol, x.dtype)
-    reg_covar = jnp.asarray(reg_covar, x.dtype)
-    return _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
-                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x))
+    return x, w, k, max_iter, jnp.asarray(tol, x.dtype), jnp.asarray(reg_covar, x.dtype), fixed
 
 
 # Iterations between convergence checks on accelerators (see ``_iterate``); on a CPU

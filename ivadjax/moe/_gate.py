@@ -345,7 +345,7 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
                pos_weight: float = 1.0, early_frames: int = 10, early_weight: float = 3.0,
                pre_onset_weight: float = 1.0, smooth_weight: float = 0.0,
                weight_decay: float = 1e-4,
-               checkpoint_dir: str = None, progress: str = None):
+               checkpoint_dir: str = None, progress: str = None, mesh=None):
     """Trains the gate and the experts' calibration on labelled episodes.
 
     Args:
@@ -381,6 +381,9 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
             frame, so that a shorter majority filter, and an earlier alarm, suffice.
         checkpoint_dir: write resumable checkpoints there (and resume from them).
         progress: label of a progress bar over epochs.
+        mesh: train data-parallel over this mesh's devices
+            (``ivadjax.parallel.make_mesh``; the batch size must be a multiple of
+            their number), the same result up to float32 summation order.
 
     Returns:
         ``(gate, history)``: the parameters of the best validation epoch, and a dict
@@ -396,7 +399,8 @@ def train_gate(eps, label, phase, skill, *, key, expert_names: Sequence[str],
     state, k_epochs = _point(su, key, *vals)
     state, hist = fit(_gate_loss, state, su.data, key=k_epochs, train_idx=su.train_idx,
                       val_idx=su.val_idx, config=su.config, static=su.static,
-                      decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress)
+                      decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress,
+                      mesh=mesh)
     return _gate_of(su, state.best_params), _history(state, hist)
 
 
@@ -452,6 +456,7 @@ def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwar
                 num_skills=kwargs.pop("num_skills"))
     checkpoint_dir = kwargs.pop("checkpoint_dir", None)
     progress = kwargs.pop("progress", None)
+    mesh = kwargs.pop("mesh", None)
     if kwargs:
         raise ValueError(f"unknown train_gate arguments {sorted(kwargs)}")
     keys, vals = [], []
@@ -468,7 +473,8 @@ def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwar
     states, k_epochs = jax.vmap(lambda k, *v: _point(su, k, *v))(jnp.stack(keys), *cols)
     states, hist = fit(_gate_loss, states, su.data, key=k_epochs, train_idx=su.train_idx,
                        val_idx=su.val_idx, config=su.config, static=su.static,
-                       decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress)
+                       decay_mask=_decay_mask, checkpoint_dir=checkpoint_dir, progress=progress,
+                       mesh=mesh)
     out = []
     for i in range(len(points)):
         params = jax.tree.map(lambda a: a[i], states.best_params)

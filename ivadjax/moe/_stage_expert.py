@@ -103,7 +103,8 @@ def _stage_probs(model, xb, sb):
 def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: int = 8,
                      batch_size: int = 128, learning_rate: float = 2e-3,
                      weight_decay: float = 1e-4, val_fraction: float = 0.1, patience: int = 8,
-                     checkpoint_dir: str = None, progress: str = None) -> StageExpert:
+                     checkpoint_dir: str = None, progress: str = None,
+                     mesh=None) -> StageExpert:
     """Trains the stage classifier on simulated successes and failures.
 
     Targets per frame are ``stage_targets(phase, label)``; the loss is class-balanced
@@ -124,6 +125,9 @@ def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: i
         patience: epochs without a better validation loss before stopping.
         checkpoint_dir: write resumable checkpoints there (and resume from them).
         progress: label of a progress bar over epochs.
+        mesh: train data-parallel over this mesh's devices
+            (``ivadjax.parallel.make_mesh``; ``batch_size`` a multiple of their
+            number).
 
     Returns:
         A :class:`StageExpert`.
@@ -174,7 +178,7 @@ def fit_stage_expert(episodes: Episodes, *, key, image_size: int = 64, epochs: i
     static = (model.num_skills, model.widths, model.embed_dim, model.hidden)
     state, _ = fit(_stage_loss, state, data, key=k_shuffle, train_idx=train_idx,
                    val_idx=val_idx, config=config, static=static,
-                   checkpoint_dir=checkpoint_dir, progress=progress)
+                   checkpoint_dir=checkpoint_dir, progress=progress, mesh=mesh)
     return StageExpert(model=model.replace(params=state.best_params), image_size=image_size)
 
 

@@ -1,0 +1,24 @@
+"""Scaling over the devices of a host with JAX's own sharding.
+
+Every path here gives the single-device result (to float32 reduction order) on a
+``jax.sharding.Mesh`` of N devices; ``tests/multidevice/`` checks that on 8 host CPU
+devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
+
+- :func:`make_mesh`: a one-axis mesh (axis ``"data"``) over the first N devices.
+- :func:`fit_gmm_sharded`: EM with the samples sharded over the mesh; XLA's SPMD
+  partitioner turns the E-step's sums (the sufficient statistics) into all-reduces,
+  and the M-step runs replicated.
+- :func:`knn_sharded`: exact cosine k-NN with the bank sharded over the mesh: each
+  device searches its rows, and a global top-k merges the per-device candidates.
+- Data-parallel training: ``ivadjax._trainer.fit(..., mesh=)`` (and
+  ``ivadjax.moe.train_gate(..., mesh=)``) splits every minibatch over the mesh with
+  the parameters and data replicated, so each device computes the loss and gradient
+  of its share and the gradients are summed across devices.
+"""
+
+from ivadjax._mesh import AXIS, make_mesh, mesh_size, pad_rows, replicate, shard_rows
+from ivadjax.parallel._em import fit_gmm_sharded
+from ivadjax.parallel._knn import knn_sharded
+
+__all__ = ["AXIS", "make_mesh", "mesh_size", "pad_rows", "shard_rows", "replicate",
+           "fit_gmm_sharded", "knn_sharded"]

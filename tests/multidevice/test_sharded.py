@@ -1,0 +1,160 @@
+"""Sharded paths on 8 host CPU devices equal the single-device ones.
+
+Run by ``tests/test_parallel.py`` in a subprocess with
+``XLA_FLAGS=--xla_force_host_platform_device_count=8``.
+"""
+
+import re
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ivadjax import moe, parallel as par
+from ivadjax.gmm import fit_gmm
+from ivadjax.knn import knn
+from ivadjax.knn._search import knn_numpy
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from test_moe import synthetic  # noqa: E402
+
+assert len(jax.devices()) == 8, "run with XLA_FLAGS=--xla_force_host_platform_device_count=8"
+MESH = par.make_mesh(8)
+
+
+def _max_diff(a, b):
+    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
+               for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def _collectives(txt):
+    return {op: len(re.findall(rf"= \S+ {op}(?:-start)?\(", txt))
+            for op in ("all-reduce", "all-gather")}
+
+
+@pytest.mark.parametrize("m", [1003, 64, 9])
+def test_sharded_knn_equals_brute_force(m):
+    """Bank rows padded to 8 blocks (1003 -> 1008, 9 -> 16); the global merge returns
+    the float64 brute-force neighbours and the single-device search's."""
+    rng = np.random.default_rng(m)
+    q = rng.normal(size=(37, 16)).astype(np.float32)
+    x = rng.normal(size=(m, 16)).astype(np.float32)
+    k = 5
+    s, i = par.knn_sharded(q, x, k, mesh=MESH, chunk_size=50)
+    rs, ri = knn_numpy(q, x, k)
+    np.testing.assert_array_equal(np.asarray(i), ri)
+    np.testing.assert_allclose(np.asarray(s), rs, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(i), np.asarray(knn(q, x, k)[1]))
+
+
+def test_sharded_knn_errors():
+    q = np.ones((2, 4), np.float32)
+    with pytest.raises(ValueError, match="k must be in"):
+        par.knn_sharded(q, np.ones((3, 4), np.float32), 4, mesh=MESH)
+    with pytest.raises(ValueError, match="channels"):
+        par.knn_sharded(q, np.ones((3, 5), np.float32), 1, mesh=MESH)
+    with pytest.raises(ValueError, match="mesh"):
+        par.knn_sharded(q, np.ones((3, 4), np.float32), 1, mesh="not a mesh")
+
+
+_X = np.concatenate([np.random.default_rng(0).normal(size=(4000, 3)) + c
+                     for c in (0.0, 4.0, 8.0)]).astype(np.float32)  # 12,000 = 8 x 1,500
+
+
+@pytest.mark.parametrize("init,tol", [("kmeans++", 0.0), ("kmeans++", 1e-3), ("random", 0.0)])
+def test_sharded_em_equals_single_device(init, tol):
+    kw = dict(key=jax.random.key(0), max_iter=30, tol=tol, init=init)
+    one = fit_gmm(_X, 3, **kw)
+    eight = par.fit_gmm_sharded(_X, 3, mesh=MESH, **kw)
+    assert int(eight.n_iter) == int(one.n_iter)
+    assert _max_diff(one, eight) < 1e-4
+    np.testing.assert_allclose(float(eight.log_likelihood), float(one.log_likelihood), rtol=1e-6)
+
+
+def test_sharded_em_pads_with_zero_weights_and_handles_many_dims():
+    x = _X[:11997]  # 3 zero-weight rows of padding on the last device
+    got = par.fit_gmm_sharded(x, 3, key=jax.random.key(0), mesh=MESH, max_iter=20, tol=0.0)
+    xp = np.concatenate([x, np.zeros((3, 3), np.float32)])
+    w = np.r_[np.ones(11997), np.zeros(3)].astype(np.float32)
+    ref = fit_gmm(xp, 3, key=jax.random.key(0), weights=w, max_iter=20, tol=0.0)
+    assert _max_diff(got, ref) < 1e-4
+    x20 = np.random.default_rng(1).normal(size=(800, 20)).astype(np.float32)  # centred M-step
+    kw = dict(key=jax.random.key(2), max_iter=5, tol=0.0)
+    assert _max_diff(fit_gmm(x20, 4, **kw), par.fit_gmm_sharded(x20, 4, mesh=MESH, **kw)) < 1e-4
+
+
+def test_sharded_em_reduces_statistics_without_gathering_the_samples():
+    from ivadjax.parallel import _em as PE
+
+    n = 8 * 2048
+    xs = par.shard_rows(jnp.asarray(np.random.default_rng(0).normal(size=(n, 9)), jnp.float32),
+                        MESH)
+    ws = par.shard_rows(jnp.ones((n,), jnp.float32), MESH)
+    txt = PE._fit.lower(xs, ws, jax.random.key(0), jnp.float32(0), jnp.float32(1e-6),
+                        mesh=MESH, k=10, covariance_type="full", max_iter=3, init="random",
+                        fixed=True, block=1).compile().as_text()
+    ops = _collectives(txt)
+    assert ops["all-reduce"] > 0 and ops["all-gather"] == 0, ops
+
+
+_GATE = synthetic(3, b=40, t=30)
+_GATE_KW = dict(expert_names=("a", "b"), num_skills=1, epochs=8, batch_size=16, patience=50)
+
+
+def test_data_parallel_gate_training_equals_single_device():
+    one, h1 = moe.train_gate(*_GATE, key=jax.random.key(1), **_GATE_KW)
+    eight, h8 = moe.train_gate(*_GATE, key=jax.random.key(1), mesh=MESH, **_GATE_KW)
+    assert _max_diff(one.params, eight.params) < 1e-4
+    np.testing.assert_allclose(h8["val_loss"], h1["val_loss"], rtol=1e-5)
+    assert h8["best_epoch"] == h1["best_epoch"]
+    pts = [dict(key=jax.random.key(1), learning_rate=1e-2),
+           dict(key=jax.random.key(2), learning_rate=3e-2, smooth_weight=1.0)]
+    for (a, _), (b, _) in zip(moe.train_gate_sweep(*_GATE, points=pts, **_GATE_KW),
+                              moe.train_gate_sweep(*_GATE, points=pts, mesh=MESH, **_GATE_KW)):
+        assert _max_diff(a.params, b.params) < 1e-4
+    with pytest.raises(ValueError, match="multiple of the mesh's 8 devices"):
+        moe.train_gate(*_GATE, key=jax.random.key(1), mesh=MESH, **{**_GATE_KW, "batch_size": 12})
+
+
+def test_data_parallel_epoch_sums_gradients_across_devices():
+    """The compiled epoch with a mesh all-reduces (the gradients); without one it has
+    no collective."""
+    from ivadjax import _trainer as T
+    from ivadjax.moe import _gate as G
+
+    eps, label, phase, skill = _GATE
+    su = G._setup(eps, label, phase, skill, None, None, None, expert_names=("a", "b"),
+                  num_skills=1, epochs=1, batch_size=16, val_fraction=0.2, patience=5,
+                  hidden=16, kernel=4, layers=2, early_frames=10)
+    state, k = G._point(su, jax.random.key(0), 1e-2, 1e-4, 2.0, 3.0, 1.0, 1.0, 0.0)
+    kw = dict(loss_fn=G._gate_loss, static=su.static, n_batches=2, batch_size=16, patience=5,
+              decay_mask=G._decay_mask, sweep=False)
+    args = (state, k, su.data, jnp.asarray(su.train_idx), jnp.asarray(su.val_idx))
+    plain = _collectives(T._run_epoch.lower(*args, **kw).compile().as_text())
+    rep = par.replicate(args, MESH)
+    sharded = _collectives(T._run_epoch.lower(*rep, mesh=MESH, **kw).compile().as_text())
+    assert plain["all-reduce"] == 0 and sharded["all-reduce"] > 0, (plain, sharded)
+
+
+def test_data_parallel_host_loop_equals_single_device():
+    """The trainer's host loop (the stage classifier's on a CPU) with a mesh."""
+    from ivadjax import _trainer as T
+    from ivadjax.moe import _gate as G
+
+    eps, label, phase, skill = _GATE
+    su = G._setup(eps, label, phase, skill, None, None, None, expert_names=("a", "b"),
+                  num_skills=1, epochs=1, batch_size=16, val_fraction=0.2, patience=5,
+                  hidden=16, kernel=4, layers=2, early_frames=10)
+    cfg = T.TrainConfig(epochs=4, batch_size=16, patience=5, host_loop=True)
+    out = []
+    for mesh in (None, MESH):
+        state, k = G._point(su, jax.random.key(0), 1e-2, 1e-4, 2.0, 3.0, 1.0, 1.0, 0.0)
+        st, hist = T.fit(G._gate_loss, state, su.data, key=k, train_idx=su.train_idx,
+                         val_idx=su.val_idx, config=cfg, static=su.static,
+                         decay_mask=G._decay_mask, mesh=mesh)
+        out.append((st.best_params, hist["val_loss"]))
+    assert _max_diff(out[0][0], out[1][0]) < 1e-4
+    np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-5)
