@@ -40,4 +40,12 @@ def test_sharded_paths_on_eight_host_devices():
                          env=env, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stdout[-6000:] + res.stderr[-3000:]
     passed = re.search(r"(\d+) passed", res.stdout)
-    assert passed and int(passed.group(1)) >= 12 and "failed" not in res.stdout, res.stdout[-2000:]
+    assert passed and int(passed.group(1)) >= 13 and "failed" not in res.stdout, res.stdout[-2000:]
+
+
+def test_rollout_mesh_needs_the_mjx_backend():
+    from ivadjax import sim
+
+    with pytest.raises(ValueError, match="backend='mjx'"):
+        sim.rollout(sim.make_task("box_grasp"), jax.random.key(0), 1, backend="native",
+                    mesh=par.make_mesh(1))

@@ -10,6 +10,8 @@ devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
   and the M-step runs replicated.
 - :func:`knn_sharded`: exact cosine k-NN with the bank sharded over the mesh: each
   device searches its rows, and a global top-k merges the per-device candidates.
+- Rollouts: ``ivadjax.sim.rollout(..., backend="mjx", mesh=)`` splits every chunk's
+  jobs over the mesh.
 - Data-parallel training: ``ivadjax._trainer.fit(..., mesh=)`` (and
   ``ivadjax.moe.train_gate(..., mesh=)``) splits every minibatch over the mesh with
   the parameters and data replicated, so each device computes the loss and gradient

@@ -78,6 +78,17 @@ def simulate_fn(task):
     return _simulator(*physics_key(task))
 
 
-def simulate(task, plans: Plan) -> Signals:
-    """Simulate a batch of plans (jax arrays ``[J, ...]``); returns device arrays."""
+def simulate(task, plans: Plan, mesh=None) -> Signals:
+    """Simulate a batch of plans (jax arrays ``[J, ...]``); returns device arrays.
+
+    With a ``mesh`` (``ivadjax.parallel.make_mesh``; J a multiple of its devices)
+    the jobs are split over its devices: the vmapped simulator then runs as one SPMD
+    program, each device stepping its share of the jobs.
+    """
+    if mesh is not None:
+        from jax.sharding import NamedSharding, PartitionSpec as P
+
+        from ivadjax._mesh import AXIS
+
+        plans = jax.device_put(plans, NamedSharding(mesh, P(AXIS)))
     return simulate_fn(task)(plans)

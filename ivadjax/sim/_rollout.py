@@ -233,6 +233,7 @@ def rollout(
     nthread: Optional[int] = None,
     render_workers: Optional[int] = None,
     progress: bool = False,
+    mesh=None,
 ) -> Episodes:
     """Simulate ``num_episodes`` labelled executions of ``task``.
 
@@ -267,6 +268,10 @@ def rollout(
             (1 on machines of up to 2 cores, else up to 8). The frames are the same
             for any number.
         progress: show a progress bar over chunks.
+        mesh: MJX only: split every chunk's jobs over this mesh's devices
+            (``ivadjax.parallel.make_mesh``; the chunk size is rounded up to a
+            multiple of their number). The episodes equal the single-device ones up
+            to float32 rounding.
 
     Returns:
         :class:`~ivadjax._types.Episodes` with ``features [B, T, F]``, ``phase``,
@@ -317,6 +322,14 @@ def rollout(
 
         C = chunk_size or mjx_chunk_size(task, J, jax.default_backend())
     C = max(2, int(C))  # an episode and its twin always share a chunk
+    if mesh is not None:
+        from ivadjax._mesh import mesh_size
+
+        if backend != "mjx":
+            raise ValueError(f"mesh splits MJX rollouts over devices; backend is {backend!r}, "
+                             f"pass backend='mjx'")
+        n_dev = mesh_size(mesh)
+        C = -(-C // n_dev) * n_dev
 
     frame_index = np.arange(task.frame_every - 1, T, task.frame_every, dtype=np.int32)
     features = np.empty((B, T, len(spec.feature_names)), np.float32)
@@ -342,7 +355,7 @@ def rollout(
             sig = nb.simulate(task, host, nthread=nthread)
             sig = Signals(*(jnp.asarray(_pad_rows(a, C)) for a in sig))
         else:
-            sig = mb.simulate(task, plans)
+            sig = mb.simulate(task, plans, mesh=mesh)
         # Episode rows of the chunk, and each one's twin row (itself when normal).
         eps = np.arange(e0, e1)
         ep_row = job_start[eps] - job_start[e0]

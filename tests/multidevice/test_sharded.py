@@ -158,3 +158,31 @@ def test_data_parallel_host_loop_equals_single_device():
         out.append((st.best_params, hist["val_loss"]))
     assert _max_diff(out[0][0], out[1][0]) < 1e-4
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-5)
+
+
+def test_mjx_rollout_split_over_devices_equals_single_device():
+    from ivadjax import sim
+    from ivadjax.sim import _mjx_backend as mb
+
+    task = sim.make_task("box_grasp")
+    kw = dict(anomalies=("none", "push_free"), backend="mjx", chunk_size=8)
+    one = sim.rollout(task, jax.random.key(3), 4, **kw)
+    eight = sim.rollout(task, jax.random.key(3), 4, mesh=MESH, **kw)
+    np.testing.assert_array_equal(np.asarray(one.anomaly), np.asarray(eight.anomaly))
+    np.testing.assert_array_equal(np.asarray(one.label), np.asarray(eight.label))
+    # float32 rounding of another compiled program, through contacts: well under the
+    # 1.5 N and 4 mm label tolerances
+    np.testing.assert_allclose(np.asarray(eight.features), np.asarray(one.features), atol=0.05)
+    # the simulator's outputs live on all 8 devices: each stepped its share of the jobs
+    plans = jax.tree.map(lambda a: jnp.repeat(a[:1], 8, axis=0),
+                         mb.Plan(*[np.asarray(f) for f in _plans(task)]))
+    sig = mb.simulate(task, plans, mesh=MESH)
+    assert len(jax.tree.leaves(sig)[0].sharding.device_set) == 8
+
+
+def _plans(task):
+    from ivadjax.sim import _rollout as R
+
+    keys = R._stack_keys(jax.random.key(0), 1)
+    plans, _ = R._plan_fn(task)(keys, keys, jnp.zeros((1,), jnp.int32), jnp.ones((1,), bool))
+    return plans
