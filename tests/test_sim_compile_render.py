@@ -70,9 +70,9 @@ def test_mjx_compiles_once_for_batch_sizes_sharing_a_chunk(cheap_physics):
     calls = []
     real = _mjx_backend.simulate
 
-    def counting(task_, plans):
+    def counting(task_, plans, mesh=None):
         calls.append(plans.ctrl.shape[0])
-        return real(task_, plans)
+        return real(task_, plans, mesh=mesh)
 
     _mjx_backend.simulate = counting
     try:
