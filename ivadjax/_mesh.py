@@ -46,23 +46,28 @@ def mesh_size(mesh: Mesh) -> int:
 
 
 def pad_rows(x, multiple: int, value=0.0):
-    """``(x padded along axis 0 to a multiple of ``multiple``, number of pad rows)``."""
-    x = jnp.asarray(x)
+    """``(x padded along axis 0 to a multiple of ``multiple``, number of pad rows)``.
+
+    A numpy array stays on the host (so that :func:`shard_rows` then sends each device
+    only its block); a jax array is padded where it is.
+    """
+    xp = np if isinstance(x, np.ndarray) else jnp
+    x = xp.asarray(x)
     pad = (-x.shape[0]) % int(multiple)
     if pad:
-        x = jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], value, x.dtype)])
+        x = xp.concatenate([x, xp.full((pad,) + x.shape[1:], value, x.dtype)])
     return x, pad
 
 
-def shard_rows(x, mesh: Mesh):
-    """``x`` placed on the mesh, split along axis 0 (its length a multiple of the mesh
-    size; see :func:`pad_rows`)."""
+def shard_rows(tree, mesh: Mesh):
+    """Every array of ``tree`` placed on the mesh, split along axis 0 (each length a
+    multiple of the mesh size; see :func:`pad_rows`)."""
     n = mesh_size(mesh)
-    if x.shape[0] % n:
-        raise ValueError(f"x has {x.shape[0]} rows, not a multiple of the {n} devices; "
-                         f"pad it first (pad_rows)")
-    spec = P(AXIS, *([None] * (x.ndim - 1)))
-    return jax.device_put(x, NamedSharding(mesh, spec))
+    for x in jax.tree.leaves(tree):
+        if x.shape[0] % n:
+            raise ValueError(f"an array has {x.shape[0]} rows, not a multiple of the {n} "
+                             f"devices; pad it first (pad_rows)")
+    return jax.device_put(tree, NamedSharding(mesh, P(AXIS)))
 
 
 def replicate(tree, mesh: Mesh):

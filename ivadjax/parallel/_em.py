@@ -136,9 +136,12 @@ def fit_gmm_sharded(x, num_components: int, *, key, mesh: Mesh, covariance_type:
 
     The samples (and weights) are padded with zero-weight rows to a multiple of the
     mesh size and placed one block per device; each EM iteration sums the blocks'
-    sufficient statistics over the mesh (module docstring), so no device holds more
-    than its block of the samples and of the ``[N, K]`` responsibilities. The
-    k-means++ initialisation draws the same seeds as the single-device fit.
+    sufficient statistics over the mesh (module docstring), so during the iterations
+    no device holds more than its block of the samples and of the ``[N, K]``
+    responsibilities. The k-means++ initialisation draws the same seeds as the
+    single-device fit; it reads every sample, and XLA gathers the samples for it
+    (``init="random"`` keeps the whole fit sharded). The argument checks of
+    ``fit_gmm`` take ``x`` onto the default device first.
 
     Args:
         x, num_components, key, covariance_type, max_iter, tol, reg_covar, init,

@@ -33,8 +33,11 @@ def _search(queries, keys, *, mesh, k, local_k, num_keys, chunk_size, query_chun
         v, p = lax.top_k(s_all, k)
         return v, jnp.take_along_axis(i_all, p, axis=1)
 
-    return jax.shard_map(local, mesh=mesh, in_specs=(P(), P(AXIS, None)),
-                         out_specs=(P(), P()), check_vma=False)(queries, keys)
+    sims, idx = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(AXIS, None)),
+                              out_specs=(P(), P()), check_vma=False)(queries, keys)
+    # one flag, checked on the host (as ``ivadjax.knn.knn``): no copy of the bank
+    finite = jnp.all(jnp.isfinite(queries)) & jnp.all(jnp.isfinite(keys))
+    return sims, idx, finite
 
 
 def knn_sharded(queries, keys, k: int, *, mesh: Mesh, chunk_size: int = 16384,
@@ -77,12 +80,16 @@ def knn_sharded(queries, keys, k: int, *, mesh: Mesh, chunk_size: int = 16384,
         raise ValueError(f"k must be in [1, M={num_m}] (the bank size), got k={k}")
     chunk_size = check_positive_int("chunk_size", chunk_size)
     query_chunk = check_positive_int("query_chunk", query_chunk)
-    if not (np.isfinite(np.asarray(queries)).all() and np.isfinite(np.asarray(keys)).all()):
-        raise ValueError("queries or keys contain NaN or inf values")
     if queries.shape[0] == 0:
         return jnp.zeros((0, k), jnp.float32), jnp.zeros((0, k), jnp.int32)
-    kp, pad = pad_rows(jnp.asarray(keys, jnp.float32), n)
+    # a host bank is padded on the host, and each device receives only its block
+    kp, pad = pad_rows(keys.astype(np.float32) if isinstance(keys, np.ndarray)
+                       else jnp.asarray(keys, jnp.float32), n)
     rows = kp.shape[0] // n
-    return _search(replicate(jnp.asarray(queries, jnp.float32), mesh), shard_rows(kp, mesh),
-                   mesh=mesh, k=k, local_k=min(k + pad, rows), num_keys=num_m,
-                   chunk_size=chunk_size, query_chunk=query_chunk)
+    sims, idx, finite = _search(replicate(queries.astype(jnp.float32), mesh),
+                                shard_rows(kp, mesh), mesh=mesh, k=k,
+                                local_k=min(k + pad, rows), num_keys=num_m,
+                                chunk_size=chunk_size, query_chunk=query_chunk)
+    if not bool(finite):
+        raise ValueError("queries or keys contain NaN or inf values")
+    return sims, idx

@@ -416,8 +416,7 @@ def _method_windows(preds, episodes, candidates, gate_window) -> tuple:
 
 def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candidates,
             tradeoff_scales, expert_params, fit_fns, train_gate, clock, log,
-            window_candidates, mcap_episodes: int = 0,
-            gate_tradeoff_thresholds=GATE_TRADEOFF_THRESHOLDS) -> dict:
+            window_candidates, gate_tradeoff_thresholds, mcap_episodes: int = 0) -> dict:
     """The rest of :func:`run_experiment` after :func:`prepare_experiment`: the gate,
     evaluation, generalisation, and the run folder."""
     task, seed, sizes, experts, held = prep.task, prep.seed, prep.sizes, prep.experts, prep.held

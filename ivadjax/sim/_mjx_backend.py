@@ -86,9 +86,7 @@ def simulate(task, plans: Plan, mesh=None) -> Signals:
     program, each device stepping its share of the jobs.
     """
     if mesh is not None:
-        from jax.sharding import NamedSharding, PartitionSpec as P
+        from ivadjax._mesh import shard_rows
 
-        from ivadjax._mesh import AXIS
-
-        plans = jax.device_put(plans, NamedSharding(mesh, P(AXIS)))
+        plans = shard_rows(plans, mesh)
     return simulate_fn(task)(plans)

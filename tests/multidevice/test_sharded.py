@@ -58,6 +58,10 @@ def test_sharded_knn_errors():
         par.knn_sharded(q, np.ones((3, 5), np.float32), 1, mesh=MESH)
     with pytest.raises(ValueError, match="mesh"):
         par.knn_sharded(q, np.ones((3, 4), np.float32), 1, mesh="not a mesh")
+    bank = np.ones((9, 4), np.float32)
+    bank[7, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        par.knn_sharded(q, bank, 1, mesh=MESH)
 
 
 _X = np.concatenate([np.random.default_rng(0).normal(size=(4000, 3)) + c
