@@ -190,6 +190,9 @@ def experiment(out_dir: str, *, overwrite: bool = False, **overrides) -> dict:
     kind = _train_settings()
     if kind not in EXPERIMENTS:
         raise ValueError(f"train.experiment must be one of {sorted(EXPERIMENTS)}, got {kind!r}")
+    if overrides.get("devices") not in (None, 1) and kind != "moe":
+        raise ValueError(f"--devices applies to the 'moe' experiments; the config runs "
+                         f"{kind!r}, which runs on one device")
     if overrides.get("mcap_episodes") and kind not in MCAP_KINDS:
         raise ValueError(f"--mcap applies to the experiment kinds {list(MCAP_KINDS)}; the "
                          f"config runs {kind!r}")
@@ -214,12 +217,17 @@ def bound_arguments(name: str) -> dict:
             return {}
 
 
-def prepare_experiment(*, log=print):
+def prepare_experiment(*, log=print, devices=None):
     """The configured ``'moe'`` experiment up to its gate, and the gate's arguments.
 
     Runs ``ivadjax.pipeline.prepare_experiment`` with the bound ``run_experiment``
     arguments and the gin-configured expert fits, inside the task's scope, exactly as
     ``experiment`` would before training its gate.
+
+    Args:
+        log: where progress lines go.
+        devices: if given, replaces ``run_experiment.devices`` (the mesh the
+            preparation runs over and the gates train over).
 
     Returns:
         ``(prepared, gate_params)``: the ``Prepared`` stage and the keyword arguments
@@ -233,6 +241,8 @@ def prepare_experiment(*, log=print):
         raise ValueError(f"a vmapped sweep of the gate needs train.experiment = 'moe', the "
                          f"config runs {kind!r}")
     run_kw = bound_arguments("run_experiment")
+    if devices is not None:
+        run_kw["devices"] = devices
     accepted = set(inspect.signature(pipeline.prepare_experiment).parameters) - {"fit_fns", "log"}
     gate_params = {**bound_arguments("train_gate"), **dict(run_kw.get("gate_params") or {})}
     with gin.config_scope(bound_task()):

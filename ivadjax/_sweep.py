@@ -16,6 +16,12 @@ paths run the points:
   ``ivadjax train CONFIG --gin-param ... --out DIR/point_NNN`` runs, in a worker
   process (``concurrent.futures`` with the spawn context) or a Ray task.
 
+With ``devices`` (``ivadjax sweep --devices N``) the points spread over N devices:
+on the vmapped path the preparation runs over a mesh of them and the gates' points
+are split across it in the one program (``ivadjax/_trainer.py``); on the local
+process path every point runs in a fresh process that sees one of them, the points
+balanced over the devices.
+
 A patrol config (``train.experiment = 'patrol'``) takes the process path with a cache
 shared by its points (``DIR/cache``: rendered patrols and backbone features) and the
 patrol study's result columns (``ivadjax.pipeline._patrol.SWEEP_COLUMNS``).
@@ -279,9 +285,12 @@ def sweep_gates(prepared, points: Sequence[Mapping], *, gate_params: Mapping,
     if bad:
         raise ValueError(f"points set {bad}, which do not sweep in one vmapped program; "
                          f"those that do: {list(VMAPPED)}")
+    from ivadjax.pipeline._experiment import with_mesh
+
     gate_key = split_key(prepared.key, "gate")
     pts = [_gate_point(pt, gate_key) for pt in points]
     shared = {k: v for k, v in dict(gate_params).items() if k not in ("key", "progress")}
+    shared = with_mesh(shared, prepared.context.mesh)  # the points split over its devices
     train = functools.partial(moe.train_gate_sweep, points=pts, progress=progress)
     return fit_fusion(prepared.scores["gate_train"], prepared.splits["gate_train"],
                       key=gate_key, train_gate=train, **shared)
@@ -331,7 +340,7 @@ def _row(i: int, pt: Mapping, res: Optional[Mapping], error: Optional[str] = Non
     return row
 
 
-def _run_vmapped(files, bindings, points, out_dir, log) -> list:
+def _run_vmapped(files, bindings, points, out_dir, log, devices=None) -> list:
     from tqdm.auto import tqdm
 
     from ivadjax import _config
@@ -341,7 +350,7 @@ def _run_vmapped(files, bindings, points, out_dir, log) -> list:
     _parse(files, bindings)
     with open(os.path.join(out_dir, "config.gin"), "w") as f:
         f.write(_config.config_text())
-    prepared, gate_params = _config.prepare_experiment(log=log)
+    prepared, gate_params = _config.prepare_experiment(log=log, devices=devices)
     log(f"training {len(points)} gates in one vmapped program")
     trained = sweep_gates(prepared, points, gate_params=gate_params, progress="gates")
     rows = []
@@ -408,18 +417,89 @@ def _train_point(files: Sequence[str], bindings: Sequence[str], out_dir: str,
         return {"error": f"{type(err).__name__}: {err}".splitlines()[0]}
 
 
-def _local_pool(tasks, workers):
+def _worker_result(fut) -> dict:
+    try:
+        return fut.result()
+    except Exception as err:  # noqa: BLE001 - a worker that died
+        return {"error": f"worker failed: {type(err).__name__}: {err}"}
+
+
+def _local_pool(tasks, workers, devices=None, fn=None):
+    """Yields ``(task index, result)`` as the points finish, ``workers`` at a time.
+
+    With ``devices`` (``_probe_devices``), every point runs in a fresh process that
+    sees one device (``_pinned``), on the device with the fewest points running.
+    """
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    with cf.ProcessPoolExecutor(max_workers=workers,
-                                mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(_train_point, *t): i for i, t in enumerate(tasks)}
-        for fut in cf.as_completed(futures):
-            try:
-                yield futures[fut], fut.result()
-            except Exception as err:  # noqa: BLE001 - a worker that died
-                yield futures[fut], {"error": f"worker failed: {type(err).__name__}: {err}"}
+    fn = fn or _train_point
+    ctx = mp.get_context("spawn")
+    if devices is None:
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
+            for fut in cf.as_completed(futures):
+                yield futures[fut], _worker_result(fut)
+        return
+    platform, ids = devices
+    share = -(-workers // len(ids))  # the most points a device runs at once
+    load = [0] * len(ids)
+    waiting, running = list(enumerate(tasks)), {}
+    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                                max_tasks_per_child=1) as pool:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                i, t = waiting.pop(0)
+                slot = load.index(min(load))
+                load[slot] += 1
+                running[pool.submit(_pinned, fn, t, platform, slot, ids[slot], share)] = (i, slot)
+            done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                i, slot = running.pop(fut)
+                load[slot] -= 1
+                yield i, _worker_result(fut)
+
+
+def _pinned(fn, task, platform: str, slot: int, device_id: str, share: int) -> dict:
+    """``fn(*task)`` in this (fresh) worker process on one device: a GPU by hiding the
+    others before JAX starts (and a share of its memory when ``share`` points run on
+    it at once); a CPU host device (``--xla_force_host_platform_device_count``) by
+    making it JAX's default device."""
+    if platform == "gpu":
+        os.environ["CUDA_VISIBLE_DEVICES"] = device_id
+        if share > 1:
+            os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / share:.2f}")
+    import jax
+
+    dev = jax.devices()[slot if platform != "gpu" else 0]
+    with jax.default_device(dev):
+        out = dict(fn(*task))
+    out["device"] = f"{platform}:{device_id}"
+    return out
+
+
+def _probe_devices(devices: int) -> tuple:
+    """``(platform, [device id] * devices)`` of the devices a worker process would see,
+    asked of a short-lived process (so that this one never takes GPU memory)."""
+    import subprocess
+    import sys
+
+    code = "import jax; print(jax.default_backend(), jax.device_count())"
+    env = {**os.environ, "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=600)
+    words = r.stdout.split()
+    if r.returncode or len(words) < 2:
+        raise ValueError(f"--devices: could not ask JAX for its devices "
+                         f"({(r.stderr.strip().splitlines() or ['no output'])[-1]})")
+    platform, count = words[-2], int(words[-1])
+    if devices > count:
+        raise ValueError(f"--devices is {devices}, but JAX sees {count} {platform} device(s)")
+    ids = [str(i) for i in range(count)]
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if platform == "gpu" and visible:
+        ids = [v.strip() for v in visible.split(",") if v.strip()]
+    return platform, ids[:devices]
 
 
 def _import_ray():
@@ -455,19 +535,23 @@ def _ray_pool(tasks, workers, address):
 
 
 def _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
-                   cache_dir=None, columns=RESULT_COLUMNS) -> list:
+                   cache_dir=None, columns=RESULT_COLUMNS, devices=None) -> list:
     from tqdm.auto import tqdm
 
     tasks = [(list(files), [*bindings, *(binding(p, v) for p, v in pt.items())],
               os.path.join(out_dir, f"point_{i:03d}"), cache_dir)
              for i, pt in enumerate(points)]
     log(f"running {len(points)} points as separate processes ({backend}, {workers} workers)")
-    pool = (_local_pool(tasks, workers) if backend == "local"
+    if devices is not None:  # (platform, ids) from _probe_devices
+        log(f"the points spread over {len(devices[1])} {devices[0]} devices")
+    pool = (_local_pool(tasks, workers, devices) if backend == "local"
             else _ray_pool(tasks, workers, address))
     rows = [None] * len(points)
     with tqdm(total=len(points), desc="points", unit="point") as bar:
         for i, out in pool:
             rows[i] = _row(i, points[i], out.get("result"), out.get("error"), columns)
+            if "device" in columns:
+                rows[i]["device"] = out.get("device")
             if out.get("error"):
                 log(f"point_{i:03d} failed: {out['error']}")
             bar.update(1)
@@ -491,7 +575,7 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
               bindings: Sequence[str] = (), random: Optional[int] = None, seed: int = 0,
               backend: str = "local", workers: Optional[int] = None,
               address: Optional[str] = None, overwrite: bool = False,
-              log: Callable = print) -> SweepResult:
+              devices: Optional[int] = None, log: Callable = print) -> SweepResult:
     """Runs the config ``files`` (then ``bindings``) at every point of ``grid``.
 
     Every point's bindings are parsed before anything runs, so an unknown binding
@@ -509,6 +593,11 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
         address: with ``backend="ray"``, a running cluster to join (default: start
             a local one).
         overwrite: replace an existing sweep folder.
+        devices: spread the points over this many devices (``None``: one). The
+            vmapped path splits its points over a mesh of them (its preparation runs
+            over the mesh too: ``run_experiment``'s ``devices``); the local process
+            path runs every point on one of them (a ``device`` column says which).
+            Not with ``backend="ray"``, whose cluster places its tasks itself.
         log: where progress lines go.
 
     Returns:
@@ -525,6 +614,9 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
                                 or workers < 1):
         raise ValueError(f"--workers must be a positive integer, got {workers!r}")
+    if devices is not None and (isinstance(devices, bool) or not isinstance(devices, int)
+                                or devices < 1):
+        raise ValueError(f"--devices must be a positive integer, got {devices!r}")
     points = sweep_points(grid, random=random, seed=seed)
     vmapped = is_vmapped(grid)
     _check_vmapped_values({p: v for p, v in grid.items() if p in VMAPPED})
@@ -539,23 +631,35 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
                          "(train.experiment = 'patrol'), which trains no gate; sweep "
                          "run_patrol_study.* parameters (docs/patrol.md)")
     if backend == "ray" and not vmapped:
+        if devices is not None:
+            raise ValueError("--devices spreads the points over this machine's devices "
+                             "(--backend local); a Ray cluster places its tasks itself")
         _import_ray()
+    probed = None  # checked before the sweep folder is made
+    if devices is not None and vmapped:
+        from ivadjax._mesh import make_mesh
+
+        make_mesh(devices)
+    elif devices is not None:
+        probed = _probe_devices(devices)
     out_dir = _prepare_out(out_dir, overwrite)
-    workers = min(len(points), workers or os.cpu_count() or 1)
+    workers = min(len(points), workers or devices or os.cpu_count() or 1)
     columns = RESULT_COLUMNS
     if vmapped:
-        rows = _run_vmapped(files, bindings, points, out_dir, log)
+        rows = _run_vmapped(files, bindings, points, out_dir, log, devices)
     else:
         cache_dir = None
         if patrol:  # the points share rendered patrols and backbone features
             from ivadjax.pipeline._patrol import SWEEP_COLUMNS
 
             cache_dir, columns = os.path.join(out_dir, "cache"), SWEEP_COLUMNS
+        if devices is not None:
+            columns = (*columns, "device")
         rows = _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
-                              cache_dir=cache_dir, columns=columns)
+                              cache_dir=cache_dir, columns=columns, devices=probed)
     result = SweepResult(out_dir=out_dir, path="vmapped" if vmapped else "process",
                          points=points, rows=rows, columns=columns)
-    write_results(out_dir, grid, result, files=files, bindings=bindings)
+    write_results(out_dir, grid, result, files=files, bindings=bindings, devices=devices)
     return result
 
 
@@ -568,7 +672,8 @@ def _fmt(v) -> str:
 
 
 def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
-                  files: Sequence[str] = (), bindings: Sequence[str] = ()) -> None:
+                  files: Sequence[str] = (), bindings: Sequence[str] = (),
+                  devices: Optional[int] = None) -> None:
     """``results.csv``, ``results.md``, ``plots/<param>.png`` and ``sweep.json``."""
     from ivadjax.pipeline._runs import write_json
 
@@ -591,7 +696,7 @@ def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
         f.write(text)
     os.makedirs(os.path.join(out_dir, "plots"), exist_ok=True)
     series = ylabel = None
-    if tuple(result.columns) != tuple(RESULT_COLUMNS):  # the patrol study's columns
+    if tuple(c for c in result.columns if c != "device") != tuple(RESULT_COLUMNS):  # patrol's
         from ivadjax.pipeline._patrol import SWEEP_PLOT
 
         series, ylabel = SWEEP_PLOT, "test metric (setting selected on validation)"
@@ -602,7 +707,7 @@ def write_results(out_dir: str, grid: Mapping, result: SweepResult, *,
                {"path": result.path, "grid": {k: list(v) for k, v in grid.items()},
                 "columns": list(result.columns),
                 "points": result.points, "files": [os.path.basename(f) for f in files],
-                "bindings": list(bindings)})
+                "bindings": list(bindings), "devices": devices})
 
 
 def _plot_param(path: str, param: str, rows: Sequence[Mapping], *, series=None,

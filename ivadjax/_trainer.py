@@ -278,11 +278,16 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         checkpoint_dir: resume from / write orbax checkpoints in this folder.
         progress: label of a tqdm progress bar over epochs (``None``: no bar).
         on_epoch: called after every epoch with ``(epoch, val_loss)`` on the host.
-        mesh: data-parallel training over the devices of this mesh
-            (``ivadjax.parallel.make_mesh``): parameters and data are replicated, each
+        mesh: train over the devices of this mesh (``ivadjax.parallel.make_mesh``).
+            One state: data parallel; parameters and data are replicated, each
             minibatch is split over the devices (the batch size must be a multiple of
-            their number), and the gradients are summed across them. The result
-            equals the single-device training up to float32 summation order.
+            their number; a batch of every training example is rounded down to one)
+            and the gradients are summed across them. A sweep: the
+            points are split over the devices (each trains its share of the points
+            on whole minibatches, with no communication; the points are padded to a
+            multiple of the devices with copies of the first, dropped at the end).
+            Either way the result equals the single-device training up to float32
+            summation order.
 
     Returns:
         ``(state, history)``: the final ``TrainState`` (``best_params`` is the
@@ -310,16 +315,23 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
             raise ValueError(f"key must hold one key per sweep point {sweep_shape}")
     else:
         check_key("key", key)
+    # a sweep over a mesh splits its points, a single state its minibatches
+    by_points = mesh is not None and bool(sweep_shape)
     static_kw = dict(loss_fn=loss_fn, static=static, n_batches=max(1, train_idx.size // batch_size),
                      batch_size=batch_size, patience=int(config.patience),
-                     decay_mask=decay_mask, sweep=bool(sweep_shape), mesh=mesh)
+                     decay_mask=decay_mask, sweep=bool(sweep_shape),
+                     mesh=None if by_points else mesh)
     if mesh is not None:
-        from ivadjax._mesh import mesh_size, replicate
+        from ivadjax._mesh import mesh_size, replicate, shard_rows
 
         n_dev = mesh_size(mesh)
-        if batch_size % n_dev:
-            raise ValueError(f"config.batch_size ({batch_size}) must be a multiple of the "
-                             f"mesh's {n_dev} devices for data-parallel training")
+        if not by_points and batch_size % n_dev:
+            if batch_size < train_idx.size or batch_size < n_dev:
+                raise ValueError(f"config.batch_size ({batch_size}) must be a multiple of "
+                                 f"the mesh's {n_dev} devices for data-parallel training")
+            # a batch of every training example: as many of them as split evenly
+            batch_size -= batch_size % n_dev
+            static_kw.update(batch_size=batch_size, n_batches=1)
         data = replicate(data, mesh)
     history = (np.full(sweep_shape + (epochs,), np.nan, np.float32),
                np.full(sweep_shape + (epochs,), np.nan, np.float32))
@@ -329,8 +341,14 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         if restored is not None:
             state, history = restored
     tr, va = jnp.asarray(train_idx), jnp.asarray(val_idx)
-    if mesh is not None:
+    n_points = sweep_shape[0] if sweep_shape else None
+    if by_points:
+        state, key = shard_rows(_pad_points((state, key), (-n_points) % n_dev), mesh)
+        tr, va = replicate((tr, va), mesh)
+    elif mesh is not None:
         state, tr, va = replicate((state, tr, va), mesh)
+    real = (lambda tree: jax.tree.map(lambda a: a[:n_points], tree)) if by_points else (
+        lambda tree: tree)
     run_epoch = _run_epoch_host if config.host_loop else _run_epoch
     start = int(np.max(np.asarray(state.epoch)))
     bar = None
@@ -341,25 +359,33 @@ def fit(loss_fn: Callable, state: TrainState, data, *, key, train_idx, val_idx,
         for ep in range(start, epochs):
             if bool(np.all(np.asarray(state.stopped))):
                 break
-            active = ~np.asarray(state.stopped)
+            active = ~np.asarray(real(state.stopped))
             state, tr_loss, val_loss = run_epoch(state, key, data, tr, va, **static_kw)
-            val_np = np.asarray(val_loss)
+            tr_loss, val_np = np.asarray(real(tr_loss)), np.asarray(real(val_loss))
             if not np.all(np.isfinite(val_np[active])):
                 raise ValueError("training diverged (non-finite validation loss); lower the "
                                  "learning rate")
-            history[0][..., ep] = np.where(active, np.asarray(tr_loss), np.nan)
+            history[0][..., ep] = np.where(active, tr_loss, np.nan)
             history[1][..., ep] = np.where(active, val_np, np.nan)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(val=f"{float(np.nanmin(val_np)):.4g}")
             if manager is not None and ((ep + 1) % every == 0 or ep + 1 == epochs):
-                _save(manager, state, history)
+                _save(manager, real(state), history)
             if on_epoch is not None:
                 on_epoch(ep, val_np)
     finally:
         if bar is not None:
             bar.close()
+    state = real(state)
     if manager is not None:
         _save(manager, state, history)
         manager.close()
     return state, {"train_loss": history[0], "val_loss": history[1]}
+
+
+def _pad_points(tree, pad: int):
+    """``tree`` with ``pad`` copies of its first sweep point appended (axis 0)."""
+    if not pad:
+        return tree
+    return jax.tree.map(lambda a: jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]), tree)

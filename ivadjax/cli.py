@@ -24,6 +24,13 @@ def _add_gin(p: argparse.ArgumentParser) -> None:
                    help="gin binding such as 'run_demo.num_train = 48' (repeatable)")
 
 
+def _add_devices(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="run a 'moe' experiment over the first N devices (default 1): MJX "
+                   "rollouts split over them, the stage classifier and the gate train "
+                   "data-parallel (docs/performance.md)")
+
+
 class _Log:
     """Prints progress lines and keeps them for the run's ``log.txt``."""
 
@@ -50,10 +57,17 @@ def _check_mcap(n) -> dict:
     return {"mcap_episodes": n} if n else {}
 
 
-def _run_config(files, params, out: str, overwrite: bool, mcap: int = 0) -> dict:
+def _check_devices(n) -> dict:
+    if n is not None and n < 1:
+        raise ValueError(f"--devices must be >= 1, got {n}")
+    return {"devices": n} if n is not None else {}
+
+
+def _run_config(files, params, out: str, overwrite: bool, mcap: int = 0,
+                devices=None) -> dict:
     from ivadjax import _config
 
-    extra = _check_mcap(mcap)
+    extra = {**_check_mcap(mcap), **_check_devices(devices)}
     _config.parse(files, params)
     log = _Log()
     metrics = _config.experiment(out, overwrite=overwrite, log=log, **extra)
@@ -75,7 +89,8 @@ def _cmd_demo(args) -> int:
         # --seed and the task are gin bindings, so each run's operative config
         # reproduces it.
         params = [*args.gin_param, *_seed_binding(args.seed), f"run_experiment.task = '{task}'"]
-        return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap)
+        return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap,
+                           args.devices)
 
     _demo.run_demo(args.out, run_task, tasks=args.tasks, overwrite=args.overwrite)
     print(f"results written to {args.out}/ (metrics.json, table.md; one run folder per task)")
@@ -85,7 +100,7 @@ def _cmd_demo(args) -> int:
 def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
     _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)], out,
-                args.overwrite, args.mcap)
+                args.overwrite, args.mcap, args.devices)
     print(f"run written to {out}/ ({_listing(out)})")
     return 0
 
@@ -169,7 +184,7 @@ def _cmd_sweep(args) -> int:
     res = _sweep.run_sweep([args.config, *args.gin], grid, out, bindings=args.gin_param,
                            random=args.random, seed=args.seed, backend=args.backend,
                            workers=args.workers, address=args.address,
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, devices=args.devices)
     with open(os.path.join(res.out_dir, "results.md")) as f:
         print(f.read(), end="")
     failed = [r["point"] for r in res.rows if r["error"]]
@@ -262,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--mcap", type=int, default=0, metavar="N",
                    help="write N test episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
+    _add_devices(d)
     _add_gin(d)
     d.set_defaults(func=_cmd_demo)
 
@@ -273,6 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mcap", type=int, default=0, metavar="N",
                    help="write N test episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
+    _add_devices(t)
     _add_gin(t)
     t.set_defaults(func=_cmd_train)
 
@@ -316,6 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --backend ray: a running Ray cluster to join")
     w.add_argument("--out", default=None, help="sweep folder (default runs/sweep-CONFIG_NAME)")
     w.add_argument("--overwrite", action="store_true", help="replace an existing sweep folder")
+    w.add_argument("--devices", type=int, default=None, metavar="N",
+                   help="spread the points over N devices: split over a mesh of them in "
+                   "the vmapped program, or one device per worker process (default: "
+                   "one device; the process path then runs N workers unless --workers)")
     _add_gin(w)
     w.set_defaults(func=_cmd_sweep)
 

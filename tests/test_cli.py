@@ -98,6 +98,11 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["train", "missing.gin"], "does not exist"),
     (["eval", "no_such_run"], "is not a run folder"),
     (["bench", "nope"], "unknown benchmark"),
+    (["demo", "--devices", "0"], "--devices must be >= 1, got 0"),
+    (["train", "experiments/moe/quick.gin", "--devices", "2"],
+     "devices is 2, but only 1 cpu device(s) are available"),
+    (["train", "experiments/patrol/base.gin", "--devices", "2"],
+     "--devices applies to the 'moe' experiments; the config runs 'patrol'"),
 ])
 def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")

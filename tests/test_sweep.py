@@ -188,6 +188,14 @@ def _cli(args, cwd):
     (["sweep", "CFG", "--grid", "gmr.num_components=[1]", "--address", "auto"],
      "--address needs --backend ray"),
     (["sweep", "CFG"], "a sweep needs at least one --grid"),
+    (["sweep", "CFG", "--grid", "train_gate.seed=[0]", "--devices", "0"],
+     "--devices must be a positive integer, got 0"),
+    (["sweep", "CFG", "--grid", "train_gate.seed=[0]", "--devices", "2"],
+     "devices is 2, but only 1 cpu device(s) are available"),
+    (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--devices", "2"],
+     "--devices is 2, but JAX sees 1 cpu device(s)"),
+    (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--devices", "1",
+      "--backend", "ray"], "--devices spreads the points over this machine's devices"),
 ])
 def test_cli_sweep_errors_are_one_line(args, message, config, tmp_path):
     args = [config if a == "CFG" else a for a in args]
@@ -232,6 +240,16 @@ def test_process_sweep_local_workers(config, tmp_path):
     out = tmp_path / "local"
     assert _process_sweep(config, out) == 0
     _check_process_outputs(out)
+
+
+@pytest.mark.slow
+def test_process_sweep_pinned_to_a_device(config, tmp_path):
+    out = tmp_path / "pinned"
+    assert _process_sweep(config, out, "--devices", "1") == 0
+    _check_process_outputs(out)
+    with open(out / "results.csv") as f:
+        assert [r["device"] for r in csv.DictReader(f)] == ["cpu:0", "cpu:0"]
+    assert json.loads((out / "sweep.json").read_text())["devices"] == 1
 
 
 @pytest.mark.slow

@@ -428,7 +428,9 @@ def train_gate_sweep(eps, label, phase, skill, *, points: Sequence[dict], **kwar
         points: per point, values of the :data:`SWEEPABLE` arguments (``key`` a PRNG
             key; the others numbers); arguments a point leaves out take ``kwargs``'s
             value or ``train_gate``'s default.
-        **kwargs: the other ``train_gate`` arguments, the same for every point.
+        **kwargs: the other ``train_gate`` arguments, the same for every point; with
+            ``mesh``, the points are split over its devices (each trains its share on
+            whole minibatches; ``ivadjax/_trainer.py``).
 
     Returns:
         A list of ``(gate, history)``, one per point; each equals what

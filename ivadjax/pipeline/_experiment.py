@@ -245,9 +245,10 @@ class _Plan(NamedTuple):
     held: Optional[str]
     sim_task: object
     needs_frames: bool
+    mesh: object  # jax.sharding.Mesh over the run's devices, or None (one device)
 
 
-def _plan(task, seed, sizes, experts, window, holdout, task_overrides) -> _Plan:
+def _plan(task, seed, sizes, experts, window, holdout, task_overrides, devices=None) -> _Plan:
     from ivadjax import sim
 
     experts = check_experts(experts)
@@ -255,6 +256,11 @@ def _plan(task, seed, sizes, experts, window, holdout, task_overrides) -> _Plan:
         raise ValueError(f"task must be one of {list(sim.task_names())}, got {task!r}")
     seed = check_int("seed", seed)
     window = check_int("window", window, minimum=1)
+    mesh = None
+    if devices is not None and check_int("devices", devices, minimum=1) > 1:
+        from ivadjax._mesh import make_mesh
+
+        mesh = make_mesh(devices)  # before anything runs: a clear error if too many
     sizes = {**DEFAULT_SIZES, **dict(sizes or {})}
     unknown = sorted(set(sizes) - set(SPLITS))
     if unknown:
@@ -265,7 +271,7 @@ def _plan(task, seed, sizes, experts, window, holdout, task_overrides) -> _Plan:
     if held is not None and held not in kinds:
         raise ValueError(f"holdout must be one of {list(kinds)}, 'first' or None, got {holdout!r}")
     needs_frames = any(get_expert(n).needs_frames for n in experts)
-    return _Plan(task, seed, sizes, experts, window, held, t, needs_frames)
+    return _Plan(task, seed, sizes, experts, window, held, t, needs_frames, mesh)
 
 
 def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights,
@@ -274,14 +280,18 @@ def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights
 
     key = jax.random.key(plan.seed)
     tag = lambda msg: log(f"[{plan.task}] {msg}")  # noqa: E731
+    mesh = plan.mesh
+    if mesh is not None:
+        tag(f"running over {mesh.devices.size} {mesh.devices.flat[0].platform} devices")
     splits = simulate_splits(plan.sim_task, key, plan.sizes, backend=backend,
-                             render=plan.needs_frames)
+                             render=plan.needs_frames, mesh=mesh)
     clock.lap("simulation", tag)
     bb = None
     if any(n == "visual_knn" for n in plan.experts):
         bb = models.get_backbone(backbone, weights=backbone_weights,
                                  input_size=backbone_input_size)
-    ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb)
+    ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb,
+                  mesh=mesh)
     fitted = fit_experts(splits, plan.experts, key=split_key(key, "experts"), context=ctx,
                          params=expert_params, fit_fns=fit_fns)
     clock.lap("expert fits", tag)
@@ -304,7 +314,7 @@ def prepare_experiment(*, task: str = "box_grasp", seed: int = 0,
                        backbone_input_size: int = 224, backend: str = "auto",
                        task_overrides: Optional[Mapping] = None,
                        fit_fns: Optional[Mapping[str, Callable]] = None,
-                       log: Callable = print) -> Prepared:
+                       devices: Optional[int] = None, log: Callable = print) -> Prepared:
     """The first stage of :func:`run_experiment`: everything before the gate.
 
     Simulates the splits, fits the experts and scores ``gate_train``, ``validation``
@@ -314,12 +324,12 @@ def prepare_experiment(*, task: str = "box_grasp", seed: int = 0,
     Args:
         task, seed, sizes, experts, features, expert_params, window, holdout,
         backbone, backbone_weights, backbone_input_size, backend, task_overrides,
-        fit_fns, log: as :func:`run_experiment`.
+        fit_fns, devices, log: as :func:`run_experiment`.
 
     Returns:
         A :class:`Prepared`.
     """
-    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
+    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides, devices)
     return _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
                     backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
                     backend=backend, fit_fns=fit_fns, clock=_Clock(), log=log)
@@ -342,7 +352,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    gate_tradeoff_thresholds: Sequence[float] = GATE_TRADEOFF_THRESHOLDS,
                    overwrite: bool = False, fit_fns: Optional[Mapping[str, Callable]] = None,
                    train_gate: Optional[Callable] = None, mcap_episodes: int = 0,
-                   log: Callable = print) -> dict:
+                   devices: Optional[int] = None, log: Callable = print) -> dict:
     """Runs one experiment and writes its run folder.
 
     Args:
@@ -378,12 +388,19 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
             (the command line passes the gin-configured ones).
         mcap_episodes: test episodes written with every method's per-frame outputs to
             ``RUN/mcap/episode_XXX.mcap`` (``ivadjax.pipeline.write_episode_mcaps``).
+        devices: run over the first ``devices`` devices of ``jax.devices()``
+            (``ivadjax.parallel.make_mesh``; ``None`` or 1: one device). MJX
+            rollouts split every chunk of episodes over them, and the stage
+            classifier and the gate train data-parallel (their batch sizes must be
+            multiples of ``devices``; a batch of every training example is rounded
+            down to one). The results otherwise equal the one-device run's up to
+            float32 summation order.
         log: where progress lines go.
 
     Returns:
         The metrics written to ``metrics.json``.
     """
-    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides)
+    plan = _plan(task, seed, sizes, experts, window, holdout, task_overrides, devices)
     mcap_episodes = check_int("mcap_episodes", mcap_episodes, minimum=0)
     # one candidate (``window``) when none are given: every choice below then keeps it
     window_candidates = _check_windows((plan.window,) if window_candidates is None
@@ -405,6 +422,15 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    clock=clock, log=log, mcap_episodes=mcap_episodes)
 
 
+def with_mesh(gate_params: Optional[Mapping], mesh) -> dict:
+    """``train_gate`` arguments with ``mesh`` added (unless they set one or it is
+    ``None``)."""
+    gate_params = dict(gate_params or {})
+    if mesh is not None:
+        gate_params.setdefault("mesh", mesh)
+    return gate_params
+
+
 def _method_windows(preds, episodes, candidates, gate_window) -> tuple:
     """``({method: window}, {method: selection})``: the gate's window as chosen with
     it, every other method's chosen on ``episodes`` (validation) from ``candidates``."""
@@ -423,10 +449,11 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
     key, splits, ctx, fitted, scores = (prep.key, prep.splits, prep.context, prep.fitted,
                                         prep.scores)
     tag = lambda msg: log(f"[{task}] {msg}")  # noqa: E731
+    gate_params = with_mesh(gate_params, ctx.mesh)
     gate, hist, selection = select_gate(
         scores["gate_train"], splits["gate_train"], scores["validation"], splits["validation"],
         key=split_key(key, "gate"), windows=window_candidates,
-        gate_params=dict(gate_params or {}), candidates=dict(gate_candidates or {}),
+        gate_params=gate_params, candidates=dict(gate_candidates or {}),
         train_gate=train_gate)
     clock.lap("gate training", tag)
 
@@ -484,6 +511,7 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
         metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
     metrics["profile_seconds"] = dict(clock.seconds)
+    metrics["devices"] = 1 if ctx.mesh is None else int(ctx.mesh.devices.size)
     table = _runs.write_results(tmp, task, metrics, fused["preds"])
     _runs.finish_run_dir(tmp, out_dir)
     log(table)

@@ -51,11 +51,14 @@ class Context(NamedTuple):
         task: the task's name.
         features: ``{"inputs": names, "modalities": {name: names}}`` of the GMR expert.
         backbone: the image backbone (``ivadjax.models.Backbone``) or ``None``.
+        mesh: the devices to train over (``ivadjax.parallel.make_mesh``; ``None``:
+            one device). The stage classifier trains data-parallel over it.
     """
 
     task: str
     features: Mapping[str, Any]
     backbone: Any = None
+    mesh: Any = None
 
 
 class ExpertScores(NamedTuple):
@@ -203,6 +206,8 @@ def _rescore_visual_knn(model, scores: ExpertScores, episodes) -> ExpertScores:
 
 def _fit_stage(splits, *, key, context: Context, **params):
     params.setdefault("progress", f"{context.task} stage classifier")
+    if context.mesh is not None:
+        params.setdefault("mesh", context.mesh)
     return moe.fit_stage_expert(splits["stage_train"], key=key, **params)
 
 

@@ -45,7 +45,7 @@ def split_key(key, name: str):
 def simulate_splits(task, key, sizes: Mapping[str, int], *,
                     anomalies: Optional[Mapping[str, Sequence[str]]] = None,
                     backend: str = "auto", render: bool = True,
-                    progress: bool = True) -> dict:
+                    progress: bool = True, mesh=None) -> dict:
     """Simulates every named split of an experiment.
 
     Args:
@@ -58,6 +58,9 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
             task's default mix for the others.
         backend, render: as ``ivadjax.sim.rollout``.
         progress: a progress bar per split.
+        mesh: devices (``ivadjax.parallel.make_mesh``) that MJX splits every chunk of
+            rollouts over; native MuJoCo (``backend`` ``"auto"`` on a CPU) runs on
+            threads and does not use it.
 
     Returns:
         ``{split: Episodes}`` in the order of ``sizes``.
@@ -71,6 +74,8 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
     unknown = sorted(set(anomalies) - set(sizes))
     if unknown:
         raise ValueError(f"anomalies names splits {unknown} that are not in sizes {list(sizes)}")
+    if mesh is not None and sim.resolve_backend(backend) != "mjx":
+        mesh = None
     out = {}
     for name, n in sizes.items():
         n = check_int(f"sizes[{name!r}]", n, minimum=0)
@@ -80,7 +85,7 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
         if progress:
             print(f"[{task.name}] simulating {n} {name} episodes", flush=True)
         out[name] = sim.rollout(task, split_key(key, name), n, anomalies=kinds,
-                                backend=backend, render=render, progress=progress)
+                                backend=backend, render=render, progress=progress, mesh=mesh)
     return out
 
 

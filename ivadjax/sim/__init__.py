@@ -47,7 +47,7 @@ from ivadjax.sim._dmp import DMP, DMPTrajectory, dmp_phase, fit_dmp, integrate_d
 from ivadjax.sim._labels import twin_labels  # noqa: E402
 from ivadjax.sim._patrol_rollout import patrol_rollout, patrol_task, render_patrol  # noqa: E402
 from ivadjax.sim._registry import make_task, register_task, task_names  # noqa: E402
-from ivadjax.sim._rollout import BACKENDS, phase_and_skill, rollout  # noqa: E402
+from ivadjax.sim._rollout import BACKENDS, phase_and_skill, resolve_backend, rollout  # noqa: E402
 from ivadjax.sim._spec import TAXONOMY, Task, TaskSpec  # noqa: E402
 
 __all__ = [
@@ -67,6 +67,7 @@ __all__ = [
     "phase_and_skill",
     "register_task",
     "render_patrol",
+    "resolve_backend",
     "rollout",
     "task_names",
     "twin_labels",

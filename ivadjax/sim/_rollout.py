@@ -32,7 +32,8 @@ from ivadjax.sim._dmp import fit_dmp
 from ivadjax.sim._model import Signals
 from ivadjax.sim._spec import Task, episode_names
 
-__all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill", "mjx_chunk_size"]
+__all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill", "mjx_chunk_size",
+           "resolve_backend"]
 
 BACKENDS = ("auto", "native", "mjx")
 
@@ -146,7 +147,9 @@ def _chunks(job_start: np.ndarray, size: int) -> list:
     return out
 
 
-def _resolve_backend(backend: str) -> str:
+def resolve_backend(backend: str) -> str:
+    """The backend ``rollout`` uses for ``backend``: ``"auto"`` is native MuJoCo
+    when JAX runs on the CPU and MJX on an accelerator."""
     check_choice("backend", backend, BACKENDS)
     if backend == "auto":
         return "native" if jax.default_backend() == "cpu" else "mjx"
@@ -293,7 +296,7 @@ def rollout(
     if render_workers is not None:
         render_workers = check_positive_int("render_workers", render_workers)
     key = jnp.asarray(check_key("key", key))
-    backend = _resolve_backend(backend)
+    backend = resolve_backend(backend)
     render = render or segmentation
     spec = task.spec
     k_kind, k_ep, k_an, k_noise = jax.random.split(key, 4)

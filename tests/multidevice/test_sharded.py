@@ -114,11 +114,6 @@ def test_data_parallel_gate_training_equals_single_device():
     assert _max_diff(one.params, eight.params) < 1e-4
     np.testing.assert_allclose(h8["val_loss"], h1["val_loss"], rtol=1e-5)
     assert h8["best_epoch"] == h1["best_epoch"]
-    pts = [dict(key=jax.random.key(1), learning_rate=1e-2),
-           dict(key=jax.random.key(2), learning_rate=3e-2, smooth_weight=1.0)]
-    for (a, _), (b, _) in zip(moe.train_gate_sweep(*_GATE, points=pts, **_GATE_KW),
-                              moe.train_gate_sweep(*_GATE, points=pts, mesh=MESH, **_GATE_KW)):
-        assert _max_diff(a.params, b.params) < 1e-4
     with pytest.raises(ValueError, match="multiple of the mesh's 8 devices"):
         moe.train_gate(*_GATE, key=jax.random.key(1), mesh=MESH, **{**_GATE_KW, "batch_size": 12})
 
@@ -190,3 +185,79 @@ def _plans(task):
     keys = R._stack_keys(jax.random.key(0), 1)
     plans, _ = R._plan_fn(task)(keys, keys, jnp.zeros((1,), jnp.int32), jnp.ones((1,), bool))
     return plans
+
+
+def test_sweep_points_split_over_devices():
+    """A sweep over a mesh gives every device its share of the points (padded with
+    copies of the first): the compiled epoch has no collective, its state lives on all
+    8 devices, and every point equals its single-device training."""
+    from ivadjax import _trainer as T
+    from ivadjax.moe import _gate as G
+
+    pts = [dict(key=jax.random.key(1), learning_rate=1e-2),
+           dict(key=jax.random.key(2), learning_rate=3e-2, smooth_weight=1.0),
+           dict(key=jax.random.key(3), learning_rate=2e-2)]
+    for (a, ha), (b, hb) in zip(moe.train_gate_sweep(*_GATE, points=pts, **_GATE_KW),
+                                moe.train_gate_sweep(*_GATE, points=pts, mesh=MESH, **_GATE_KW)):
+        assert _max_diff(a.params, b.params) < 1e-4
+        np.testing.assert_allclose(hb["val_loss"], ha["val_loss"], rtol=1e-5)
+        assert hb["best_epoch"] == ha["best_epoch"]
+    eps, label, phase, skill = _GATE
+    su = G._setup(eps, label, phase, skill, None, None, None, expert_names=("a", "b"),
+                  num_skills=1, epochs=1, batch_size=16, val_fraction=0.2, patience=5,
+                  hidden=16, kernel=4, layers=2, early_frames=10)
+    state, k = jax.vmap(lambda key: G._point(su, key, 1e-2, 1e-4, 2.0, 3.0, 1.0, 1.0, 0.0))(
+        jax.random.split(jax.random.key(0), 8))
+    state, k = par.shard_rows((state, k), MESH)
+    data, tr, va = par.replicate((su.data, jnp.asarray(su.train_idx), jnp.asarray(su.val_idx)),
+                                 MESH)
+    kw = dict(loss_fn=G._gate_loss, static=su.static, n_batches=2, batch_size=16, patience=5,
+              decay_mask=G._decay_mask, sweep=True)
+    compiled = T._run_epoch.lower(state, k, data, tr, va, **kw).compile()
+    assert _collectives(compiled.as_text()) == {"all-reduce": 0, "all-gather": 0}
+    out, _, _ = compiled(state, k, data, tr, va)
+    assert len(out.best_val.sharding.device_set) == 8
+
+
+def test_experiment_and_vmapped_sweep_over_the_mesh():
+    """``prepare_experiment(devices=8)``: the stage classifier is trained over the
+    mesh, and the sweep's gates split over it equal those trained on one device."""
+    from ivadjax import _sweep as S
+    from ivadjax import pipeline as P
+
+    sizes = dict(demos=4, calibration=1, stage_train=2, gate_train=12, validation=4, test=4)
+    prep = P.prepare_experiment(task="box_grasp", sizes=sizes, experts=("gmr", "stage_classifier"),
+                                holdout=None, devices=8, log=lambda m: None,
+                                expert_params={"gmr": {"num_components": 2},
+                                               "stage_classifier": {"epochs": 2}})
+    assert par.mesh_size(prep.context.mesh) == 8
+    for leaf in jax.tree.leaves(prep.fitted["stage_classifier"].model.params):
+        assert len(leaf.sharding.device_set) == 8
+    pts = [{"train_gate.learning_rate": 1e-2}, {"train_gate.learning_rate": 3e-2},
+           {"train_gate.early_weight": 3.0}]
+    kw = dict(epochs=4, batch_size=8)
+    one = prep._replace(context=prep.context._replace(mesh=None))
+    for (a, _), (b, _) in zip(S.sweep_gates(prep, pts, gate_params=kw),
+                              S.sweep_gates(one, pts, gate_params=kw)):
+        assert _max_diff(a.params, b.params) < 1e-4
+    with pytest.raises(ValueError, match="devices is 9, but only 8"):
+        P.prepare_experiment(task="box_grasp", sizes=sizes, devices=9)
+
+
+def _probe(tag):
+    """Where a pinned worker's JAX puts a new array."""
+    return {"tag": tag, "array_on": str(next(iter(jnp.zeros(2).devices())))}
+
+
+def test_process_sweep_workers_pinned_to_devices():
+    """The local process pool with devices: every point in a fresh process that puts
+    its arrays on its own device, both devices used."""
+    from ivadjax import _sweep as S
+
+    out = S._pinned(_probe, ("x",), "cpu", 5, "5", 1)
+    assert out == {"tag": "x", "array_on": str(jax.devices()[5]), "device": "cpu:5"}
+    tasks = [([("tag", str(i))],) for i in range(6)]
+    got = dict(S._local_pool(tasks, 2, devices=("cpu", ["0", "1"]), fn=dict))
+    assert sorted(got) == list(range(6))
+    assert all(got[i]["tag"] == str(i) and "error" not in got[i] for i in got)
+    assert {r["device"] for r in got.values()} == {"cpu:0", "cpu:1"}, got
