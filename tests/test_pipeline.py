@@ -327,3 +327,33 @@ def test_decision_threshold_is_chosen_on_validation(synthetic_fit):
         select_gate(scores["gate_train"], splits["gate_train"], val, splits["validation"],
                     key=jax.random.key(1), windows=[4], gate_params={"epochs": 1},
                     candidates={"decision_threshold": [1.5]})
+
+
+def test_stage_classifier_trains_over_the_context_mesh():
+    """The registered stage classifier trains over ``Context.mesh`` (what
+    ``run_experiment(devices=N)`` sets): its parameters come back placed on that
+    mesh, equal to those trained without one (the 8-device runs are in
+    ``tests/multidevice/``)."""
+    from jax.sharding import NamedSharding
+
+    from ivadjax._mesh import make_mesh
+
+    b, t = 4, 6
+    rng = np.random.default_rng(0)
+    label = np.zeros((b, t), bool)
+    label[::2, 3:] = True
+    ep = Episodes(features=np.zeros((b, t, 2), np.float32),
+                  phase=np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1)),
+                  skill=np.zeros((b, t), np.int32), label=label, anomaly=np.zeros(b, np.int32),
+                  frames=rng.integers(0, 256, (b, 3, 8, 8, 3), dtype=np.uint8),
+                  frame_index=np.array([0, 2, 4], np.int32), feature_names=("x", "y"),
+                  skill_names=("s",))
+    fit = P.get_expert("stage_classifier").fit
+    kw = dict(key=jax.random.key(0), image_size=8, epochs=2, batch_size=4, progress=None)
+    mesh = make_mesh(1)
+    over = fit({"stage_train": ep}, context=CTX._replace(mesh=mesh), **kw)
+    plain = fit({"stage_train": ep}, context=CTX, **kw)
+    for a, c in zip(jax.tree.leaves(over.model.params), jax.tree.leaves(plain.model.params)):
+        assert isinstance(a.sharding, NamedSharding) and a.sharding.mesh == mesh
+        assert not isinstance(c.sharding, NamedSharding)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-6)

@@ -220,19 +220,16 @@ def test_sweep_points_split_over_devices():
 
 
 def test_experiment_and_vmapped_sweep_over_the_mesh():
-    """``prepare_experiment(devices=8)``: the stage classifier is trained over the
-    mesh, and the sweep's gates split over it equal those trained on one device."""
+    """``prepare_experiment(devices=8)`` carries the mesh in its context, and the
+    sweep's gates split over it equal those trained on one device."""
     from ivadjax import _sweep as S
     from ivadjax import pipeline as P
 
-    sizes = dict(demos=4, calibration=1, stage_train=2, gate_train=12, validation=4, test=4)
-    prep = P.prepare_experiment(task="box_grasp", sizes=sizes, experts=("gmr", "stage_classifier"),
-                                holdout=None, devices=8, log=lambda m: None,
-                                expert_params={"gmr": {"num_components": 2},
-                                               "stage_classifier": {"epochs": 2}})
+    sizes = dict(demos=4, calibration=1, stage_train=0, gate_train=12, validation=4, test=4)
+    prep = P.prepare_experiment(task="box_grasp", sizes=sizes, experts=("gmr",), holdout=None,
+                                devices=8, log=lambda m: None,
+                                expert_params={"gmr": {"num_components": 2}})
     assert par.mesh_size(prep.context.mesh) == 8
-    for leaf in jax.tree.leaves(prep.fitted["stage_classifier"].model.params):
-        assert len(leaf.sharding.device_set) == 8
     pts = [{"train_gate.learning_rate": 1e-2}, {"train_gate.learning_rate": 3e-2},
            {"train_gate.early_weight": 3.0}]
     kw = dict(epochs=4, batch_size=8)
