@@ -56,13 +56,19 @@ from ivadjax._mesh import AXIS
 
 def _best(fn, repeats: int) -> float:
     """Seconds of the fastest of ``repeats`` calls of ``fn`` after a first one."""
-    jax.block_until_ready(fn())
+    return _best_and_result(fn, repeats)[0]
+
+
+def _best_and_result(fn, repeats: int):
+    """``(seconds of the fastest of repeats calls after a first one, that first
+    call's result)``."""
+    first = jax.block_until_ready(fn())
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
-    return min(times)
+    return min(times), first
 
 
 def _mesh(n: int):
@@ -134,9 +140,8 @@ def em_rate(n: int, samples: int, iters: int, repeats: int) -> float:
     kw = dict(key=jax.random.key(4), max_iter=iters, tol=0.0, init="random")
     fn = ((lambda: fit_gmm(x, 10, **kw)) if mesh is None
           else (lambda: par.fit_gmm_sharded(x, 10, mesh=mesh, **kw)))
-    g = fn()
-    done = int(np.asarray(g.n_iter))
-    return done / _best(fn, repeats)
+    sec, g = _best_and_result(fn, repeats)  # the first fit compiles and says how many
+    return int(np.asarray(g.n_iter)) / sec  # iterations each fit runs (tol 0: max_iter)
 
 
 def _efficiency(rows, key):
