@@ -28,10 +28,11 @@ import argparse
 import os
 import statistics
 import tempfile
-import time
 
 import jax
 import numpy as np
+
+from _timing import timed  # benchmarks/_timing.py
 
 from ivadjax import export, gmm
 import ivadjax.deploy as deploy
@@ -45,14 +46,7 @@ def make_data(n, rng):
 
 
 def median_time(fn, repeats):
-    for _ in range(5):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return statistics.median(timed(fn, repeats, warmup=5)[0])
 
 
 def fused(run_dir, repeats):

@@ -23,22 +23,16 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from _timing import timed  # benchmarks/_timing.py
+
 
 def median_ms(fn, repeats: int) -> float:
-    for _ in range(5):
-        jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return 1e3 * statistics.median(timed(fn, repeats, warmup=5)[0])
 
 
 def main(argv=None):
@@ -110,8 +104,6 @@ def main(argv=None):
         return moe.gate_stream_step(gate, state, e_t, zero_phase, zero_skill)[1]
 
     # The one jitted function per frame, from a fused payload of these parts.
-    from types import SimpleNamespace
-
     from ivadjax.export import FrameInput, frame_params, make_frame_step
     from ivadjax.export._fused import fused_payload
     from ivadjax.pipeline import Context, Run

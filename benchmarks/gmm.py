@@ -24,11 +24,12 @@ from __future__ import annotations
 import argparse
 import importlib.metadata
 import json
-import time
 import warnings
 
 import jax
 import numpy as np
+
+from _timing import timed  # benchmarks/_timing.py
 
 
 def make_data(n: int, d: int, k: int, seed: int = 0) -> np.ndarray:
@@ -56,12 +57,7 @@ def floor(n: int, d: int, k: int) -> dict:
 
 
 def best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    return min(timed(fn, repeats, warmup=0)[0])
 
 
 def per_iteration(run, iters: int, repeats: int) -> float:

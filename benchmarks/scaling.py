@@ -35,7 +35,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -52,6 +51,7 @@ from jax.sharding import NamedSharding, PartitionSpec as P
 
 from ivadjax import moe, parallel as par
 from ivadjax._mesh import AXIS
+from _timing import timed  # benchmarks/_timing.py
 
 
 def _best(fn, repeats: int) -> float:
@@ -62,12 +62,7 @@ def _best(fn, repeats: int) -> float:
 def _best_and_result(fn, repeats: int):
     """``(seconds of the fastest of repeats calls after a first one, that first
     call's result)``."""
-    first = jax.block_until_ready(fn())
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
+    times, first = timed(fn, repeats, warmup=1)
     return min(times), first
 
 
