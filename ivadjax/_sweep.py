@@ -33,6 +33,7 @@ Outputs (``write_results``): ``results.csv``, ``results.md``, ``plots/<param>.pn
 from __future__ import annotations
 
 import ast
+import contextlib
 import csv
 import itertools
 import math
@@ -510,32 +511,75 @@ def _import_ray():
     return ray
 
 
-def _ray_pool(tasks, workers, address):
+def _check_gpus_per_point(gpus) -> None:
+    if gpus is None:
+        return
+    if (isinstance(gpus, bool) or not isinstance(gpus, (int, float)) or not math.isfinite(gpus)
+            or gpus < 0 or (gpus > 1 and gpus != int(gpus))):
+        raise ValueError(f"--gpus-per-point must be 0, a fraction of one GPU (0 < G <= 1) "
+                         f"or a whole number of GPUs, got {gpus!r}")
+
+
+@contextlib.contextmanager
+def _ray_cluster(workers: int, address: Optional[str], gpus_per_point: Optional[float]):
+    """Connects to (or starts) the Ray cluster for the sweep and yields the GPUs each
+    point asks for: ``gpus_per_point``, or by default one where the cluster has GPUs
+    and none where it has not. Stops a cluster it started."""
     ray = _import_ray()
     started = not ray.is_initialized()
     if started:
         if address:
             ray.init(address=address, log_to_driver=False)
-        else:  # a local cluster of ``workers`` CPUs
+        else:  # a local cluster of ``workers`` CPUs (and the GPUs Ray finds)
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(_train_point)
-        refs = {remote.remote(*t): i for i, t in enumerate(tasks)}
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                try:
-                    yield refs[ref], ray.get(ref)
-                except Exception as err:  # noqa: BLE001 - a task that died
-                    yield refs[ref], {"error": f"ray task failed: {type(err).__name__}"}
+        per_node = [float(n.get("Resources", {}).get("GPU", 0.0)) for n in ray.nodes()
+                    if n.get("Alive", True)]
+        most = max(per_node, default=0.0)
+        gpus = (min(1.0, most) if gpus_per_point is None else float(gpus_per_point))
+        if gpus > most:
+            raise ValueError(f"--gpus-per-point is {gpus:g}, but no node of the Ray cluster "
+                             f"has that many GPUs (the most on one node: {most:g})")
+        yield gpus
     finally:
         if started:
             ray.shutdown()
 
 
-def _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
-                   cache_dir=None, columns=RESULT_COLUMNS, devices=None) -> list:
+def _ray_point(files, bindings, out_dir, cache_dir, gpus: float) -> dict:
+    """A Ray task: :func:`_train_point` on the GPUs Ray gave it (Ray sets
+    ``CUDA_VISIBLE_DEVICES``; a fraction of a GPU also takes that fraction of its
+    memory, ``XLA_PYTHON_CLIENT_MEM_FRACTION`` unless set), with a ``device`` entry
+    naming the node, JAX's platform and the Ray GPU ids."""
+    import ray
+
+    if 0 < gpus < 1:
+        os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 * gpus:.2f}")
+    out = dict(_train_point(files, bindings, out_dir, cache_dir))
+    import jax
+
+    ids = [str(i) for i in ray.get_gpu_ids()]
+    out["device"] = (f"{ray.util.get_node_ip_address()} {jax.default_backend()}"
+                     + (f" (Ray GPU {','.join(ids)})" if ids else ""))
+    return out
+
+
+def _ray_pool(tasks, gpus: float):
+    ray = _import_ray()
+    remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=0)(_ray_point)
+    refs = {remote.remote(*t, gpus): i for i, t in enumerate(tasks)}
+    pending = list(refs)
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        for ref in done:
+            try:
+                yield refs[ref], ray.get(ref)
+            except Exception as err:  # noqa: BLE001 - a task that died
+                yield refs[ref], {"error": f"ray task failed: {type(err).__name__}"}
+
+
+def _run_processes(files, bindings, points, out_dir, backend, workers, log,
+                   cache_dir=None, columns=RESULT_COLUMNS, devices=None, gpus=0.0) -> list:
     from tqdm.auto import tqdm
 
     tasks = [(list(files), [*bindings, *(binding(p, v) for p, v in pt.items())],
@@ -544,8 +588,10 @@ def _run_processes(files, bindings, points, out_dir, backend, workers, address, 
     log(f"running {len(points)} points as separate processes ({backend}, {workers} workers)")
     if devices is not None:  # (platform, ids) from _probe_devices
         log(f"the points spread over {len(devices[1])} {devices[0]} devices")
+    if backend == "ray":
+        log(f"each point asks Ray for 1 CPU and {gpus:g} GPU")
     pool = (_local_pool(tasks, workers, devices) if backend == "local"
-            else _ray_pool(tasks, workers, address))
+            else _ray_pool(tasks, gpus))
     rows = [None] * len(points)
     with tqdm(total=len(points), desc="points", unit="point") as bar:
         for i, out in pool:
@@ -558,14 +604,19 @@ def _run_processes(files, bindings, points, out_dir, backend, workers, address, 
     return rows
 
 
-def _prepare_out(out_dir: str, overwrite: bool) -> str:
+def _check_out(out_dir: str, overwrite: bool) -> str:
     out_dir = os.path.abspath(out_dir)
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise ValueError(f"--out {out_dir!r} is a file, not a folder")
+    if os.path.isdir(out_dir) and os.listdir(out_dir) and not overwrite:
+        raise ValueError(f"--out {out_dir!r} exists and is not empty; choose another "
+                         "folder or pass --overwrite to replace it")
+    return out_dir
+
+
+def _prepare_out(out_dir: str, overwrite: bool) -> str:
+    out_dir = _check_out(out_dir, overwrite)
     if os.path.isdir(out_dir) and os.listdir(out_dir):
-        if not overwrite:
-            raise ValueError(f"--out {out_dir!r} exists and is not empty; choose another "
-                             "folder or pass --overwrite to replace it")
         shutil.rmtree(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     return out_dir
@@ -575,7 +626,8 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
               bindings: Sequence[str] = (), random: Optional[int] = None, seed: int = 0,
               backend: str = "local", workers: Optional[int] = None,
               address: Optional[str] = None, overwrite: bool = False,
-              devices: Optional[int] = None, log: Callable = print) -> SweepResult:
+              devices: Optional[int] = None, gpus_per_point: Optional[float] = None,
+              log: Callable = print) -> SweepResult:
     """Runs the config ``files`` (then ``bindings``) at every point of ``grid``.
 
     Every point's bindings are parsed before anything runs, so an unknown binding
@@ -598,6 +650,9 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
             over the mesh too: ``run_experiment``'s ``devices``); the local process
             path runs every point on one of them (a ``device`` column says which).
             Not with ``backend="ray"``, whose cluster places its tasks itself.
+        gpus_per_point: with ``backend="ray"``, the GPUs each point's task asks Ray
+            for (a fraction shares a GPU; default: 1 where a node of the cluster has
+            a GPU, else 0). The results table gets a ``device`` column.
         log: where progress lines go.
 
     Returns:
@@ -611,6 +666,10 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
         raise ValueError(f"--backend must be 'local' or 'ray', got {backend!r}")
     if address is not None and backend != "ray":
         raise ValueError("--address needs --backend ray")
+    if gpus_per_point is not None and backend != "ray":
+        raise ValueError("--gpus-per-point needs --backend ray (with --backend local, "
+                         "--devices N pins each point to one device)")
+    _check_gpus_per_point(gpus_per_point)
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
                                 or workers < 1):
         raise ValueError(f"--workers must be a positive integer, got {workers!r}")
@@ -642,21 +701,26 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
         make_mesh(devices)
     elif devices is not None:
         probed = _probe_devices(devices)
-    out_dir = _prepare_out(out_dir, overwrite)
+    _check_out(out_dir, overwrite)
     workers = min(len(points), workers or devices or os.cpu_count() or 1)
-    columns = RESULT_COLUMNS
-    if vmapped:
-        rows = _run_vmapped(files, bindings, points, out_dir, log, devices)
-    else:
-        cache_dir = None
-        if patrol:  # the points share rendered patrols and backbone features
-            from ivadjax.pipeline._patrol import SWEEP_COLUMNS
+    ray_path = backend == "ray" and not vmapped
+    with (_ray_cluster(workers, address, gpus_per_point) if ray_path
+          else contextlib.nullcontext(0.0)) as gpus:  # the cluster is checked first
+        out_dir = _prepare_out(out_dir, overwrite)
+        columns = RESULT_COLUMNS
+        if vmapped:
+            rows = _run_vmapped(files, bindings, points, out_dir, log, devices)
+        else:
+            cache_dir = None
+            if patrol:  # the points share rendered patrols and backbone features
+                from ivadjax.pipeline._patrol import SWEEP_COLUMNS
 
-            cache_dir, columns = os.path.join(out_dir, "cache"), SWEEP_COLUMNS
-        if devices is not None:
-            columns = (*columns, "device")
-        rows = _run_processes(files, bindings, points, out_dir, backend, workers, address, log,
-                              cache_dir=cache_dir, columns=columns, devices=probed)
+                cache_dir, columns = os.path.join(out_dir, "cache"), SWEEP_COLUMNS
+            if devices is not None or ray_path:
+                columns = (*columns, "device")
+            rows = _run_processes(files, bindings, points, out_dir, backend, workers, log,
+                                  cache_dir=cache_dir, columns=columns, devices=probed,
+                                  gpus=gpus)
     result = SweepResult(out_dir=out_dir, path="vmapped" if vmapped else "process",
                          points=points, rows=rows, columns=columns)
     write_results(out_dir, grid, result, files=files, bindings=bindings, devices=devices)

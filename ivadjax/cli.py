@@ -184,7 +184,8 @@ def _cmd_sweep(args) -> int:
     res = _sweep.run_sweep([args.config, *args.gin], grid, out, bindings=args.gin_param,
                            random=args.random, seed=args.seed, backend=args.backend,
                            workers=args.workers, address=args.address,
-                           overwrite=args.overwrite, devices=args.devices)
+                           overwrite=args.overwrite, devices=args.devices,
+                           gpus_per_point=args.gpus_per_point)
     with open(os.path.join(res.out_dir, "results.md")) as f:
         print(f.read(), end="")
     failed = [r["point"] for r in res.rows if r["error"]]
@@ -337,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="spread the points over N devices: split over a mesh of them in "
                    "the vmapped program, or one device per worker process (default: "
                    "one device; the process path then runs N workers unless --workers)")
+    w.add_argument("--gpus-per-point", type=float, default=None, metavar="G",
+                   help="with --backend ray: the GPUs each point asks Ray for (0.5 shares "
+                   "a GPU between two points; default 1 where the cluster has GPUs, else 0)")
     _add_gin(w)
     w.set_defaults(func=_cmd_sweep)
 

@@ -196,6 +196,12 @@ def _cli(args, cwd):
      "--devices is 2, but JAX sees 1 cpu device(s)"),
     (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--devices", "1",
       "--backend", "ray"], "--devices spreads the points over this machine's devices"),
+    (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--gpus-per-point", "1"],
+     "--gpus-per-point needs --backend ray"),
+    (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--gpus-per-point", "-1",
+      "--backend", "ray"], "--gpus-per-point must be 0, a fraction of one GPU"),
+    (["sweep", "CFG", "--grid", "box_grasp/gmr.num_components=[1]", "--gpus-per-point", "1.5",
+      "--backend", "ray"], "--gpus-per-point must be 0, a fraction of one GPU"),
 ])
 def test_cli_sweep_errors_are_one_line(args, message, config, tmp_path):
     args = [config if a == "CFG" else a for a in args]
@@ -258,3 +264,37 @@ def test_process_sweep_on_a_local_ray_cluster(config, tmp_path):
     out = tmp_path / "ray"
     assert _process_sweep(config, out, "--backend", "ray") == 0
     _check_process_outputs(out)
+    with open(out / "results.csv") as f:  # no GPU here: the tasks asked for none
+        assert all(r["device"].endswith(" cpu") for r in csv.DictReader(f))
+
+
+@pytest.mark.slow
+def test_ray_sweep_asking_for_gpus_the_cluster_lacks_is_one_line(config, tmp_path):
+    pytest.importorskip("ray")
+    r = _cli(["sweep", config, "--grid", "box_grasp/gmr.num_components=[1]", "--backend", "ray",
+              "--workers", "1", "--gpus-per-point", "1", "--out", str(tmp_path / "out")],
+             cwd=str(tmp_path))
+    assert r.returncode == 2, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip().startswith("ivadjax: error")]
+    assert lines == ["ivadjax: error: --gpus-per-point is 1, but no node of the Ray cluster "
+                     "has that many GPUs (the most on one node: 0)"], r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_ray_sweep_points_take_the_gpus_ray_gives_them(config, tmp_path):
+    """A local cluster that declares one GPU (Ray schedules by its resource count;
+    JAX on this CPU-only install still runs on the CPU): half a GPU per point puts
+    both points on GPU 0, and the device column says so."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray_gpu"
+        assert _process_sweep(config, out, "--backend", "ray", "--gpus-per-point", "0.5") == 0
+        assert ray.is_initialized()  # the sweep joined this cluster and left it running
+    finally:
+        ray.shutdown()
+    _check_process_outputs(out)
+    with open(out / "results.csv") as f:
+        devices = [r["device"] for r in csv.DictReader(f)]
+    assert len(devices) == 2 and all(d.endswith(" cpu (Ray GPU 0)") for d in devices), devices
