@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-__all__ = ["AXIS", "make_mesh", "mesh_size", "pad_rows", "shard_rows", "replicate"]
+__all__ = ["AXIS", "make_mesh", "mesh_size", "pad_rows", "shard_rows", "replicate",
+           "to_local"]
 
 #: The name of the mesh axis that examples (samples, bank rows, minibatch rows) split over.
 AXIS = "data"
@@ -73,3 +74,21 @@ def shard_rows(tree, mesh: Mesh):
 def replicate(tree, mesh: Mesh):
     """Every array of ``tree`` copied to every device of the mesh."""
     return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def to_local(tree):
+    """``tree`` with every array that spans other processes' devices gathered here.
+
+    On a mesh over several processes (``jax.distributed``; one per host) a sharded
+    result has rows on devices this process cannot read. Each such array becomes the
+    whole array on this process's default device (``process_allgather``, run by every
+    process); arrays this process holds entirely are returned as they are.
+    """
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return jnp.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return x
+
+    return jax.tree.map(one, tree)

@@ -10,9 +10,13 @@ and exit with status 2, without a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import runpy
+import shutil
 import sys
+import tempfile
+from typing import Optional
 
 __all__ = ["main"]
 
@@ -29,6 +33,64 @@ def _add_devices(p: argparse.ArgumentParser) -> None:
                    help="run a 'moe' experiment over the first N devices (default 1): MJX "
                    "rollouts split over them, the stage classifier and the gate train "
                    "data-parallel (docs/performance.md)")
+
+
+def _add_processes(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("several hosts (jax.distributed; docs/performance.md)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="join a run of one process per host: the first process's address "
+                   "and a free port; with --num-processes, --process-id and --devices")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="how many processes take part (one per host)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's number, 0 to N-1; process 0 writes the results")
+
+
+def _join_processes(args) -> Optional[int]:
+    """Joins a run of several processes (``jax.distributed.initialize``) before JAX
+    starts, so that ``--devices N`` counts the devices of all of them. Returns this
+    process's number, or ``None`` when the run has one process."""
+    given = (args.coordinator, args.num_processes, args.process_id)
+    if all(v is None for v in given):
+        return None
+    if any(v is None for v in given):
+        raise ValueError("--coordinator, --num-processes and --process-id go together: "
+                         "every process of the run gets all three")
+    if args.num_processes < 1:
+        raise ValueError(f"--num-processes must be >= 1, got {args.num_processes}")
+    if not 0 <= args.process_id < args.num_processes:
+        raise ValueError(f"--process-id must be in [0, {args.num_processes - 1}] "
+                         f"(--num-processes {args.num_processes}), got {args.process_id}")
+    if args.devices is None:
+        raise ValueError("--coordinator runs one experiment over the devices of every "
+                         "process: give --devices N, N counting the devices of all of them")
+    import jax
+
+    # CPU processes exchange their collectives through gloo (GPUs use NCCL regardless)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except Exception as err:  # noqa: BLE001 - a connection failure, said in one line
+        first = (str(err).strip().splitlines() or [""])[0][:200]
+        raise ValueError(f"--coordinator {args.coordinator}: could not join the "
+                         f"{args.num_processes} processes ({type(err).__name__}: {first})"
+                         ) from None
+    return jax.process_index()
+
+
+@contextlib.contextmanager
+def _results_folder(out: str, process: Optional[int]):
+    """``out`` for the process that writes the results (the only one, or process 0);
+    for every other process of a distributed run, a temporary folder removed after."""
+    if not process:
+        yield out
+        return
+    tmp = tempfile.mkdtemp(prefix=f"ivadjax-process{process}-")
+    try:
+        yield os.path.join(tmp, "run")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 class _Log:
@@ -92,15 +154,25 @@ def _cmd_demo(args) -> int:
         return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap,
                            args.devices)
 
-    _demo.run_demo(args.out, run_task, tasks=args.tasks, overwrite=args.overwrite)
+    process = _join_processes(args)
+    with _results_folder(args.out, process) as out:
+        _demo.run_demo(out, run_task, tasks=args.tasks, overwrite=args.overwrite)
+    if process:
+        print(f"process {process} done; process 0 writes the results to {args.out}/")
+        return 0
     print(f"results written to {args.out}/ (metrics.json, table.md; one run folder per task)")
     return 0
 
 
 def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
-    _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)], out,
-                args.overwrite, args.mcap, args.devices)
+    process = _join_processes(args)
+    with _results_folder(out, process) as where:
+        _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)],
+                    where, args.overwrite, args.mcap, args.devices)
+    if process:
+        print(f"process {process} done; process 0 writes the run to {out}/")
+        return 0
     print(f"run written to {out}/ ({_listing(out)})")
     return 0
 
@@ -279,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write N test episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
     _add_devices(d)
+    _add_processes(d)
     _add_gin(d)
     d.set_defaults(func=_cmd_demo)
 
@@ -291,6 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write N test episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")
     _add_devices(t)
+    _add_processes(t)
     _add_gin(t)
     t.set_defaults(func=_cmd_train)
 

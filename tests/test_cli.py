@@ -103,6 +103,12 @@ def test_train_runs_a_config(tmp_path, capsys):
      "devices is 2, but only 1 cpu device(s) are available"),
     (["train", "experiments/patrol/base.gin", "--devices", "2"],
      "--devices applies to the 'moe' experiments; the config runs 'patrol'"),
+    (["train", "experiments/moe/quick.gin", "--coordinator", "localhost:1"],
+     "--coordinator, --num-processes and --process-id go together"),
+    (["demo", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "2",
+      "--devices", "2"], "--process-id must be in [0, 1] (--num-processes 2), got 2"),
+    (["train", "experiments/moe/quick.gin", "--coordinator", "localhost:1", "--num-processes",
+      "2", "--process-id", "0"], "give --devices N, N counting the devices of all of them"),
 ])
 def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -112,3 +118,71 @@ def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
                            os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+DISTRIBUTED_GIN = """include 'moe/base.gin'
+run_experiment.experts = ('gmr',)
+run_experiment.holdout = None
+run_experiment.backend = 'native'
+run_experiment.sizes = {'demos': 4, 'calibration': 1, 'stage_train': 0, 'gate_train': 16,
+                        'validation': 8, 'test': 8}
+run_experiment.gate_candidates = {}
+run_experiment.window_candidates = [2, 4]
+run_experiment.tradeoff_scales = (1.0,)
+train_gate.epochs = 3
+train_gate.batch_size = 8
+"""
+
+
+def _train_processes(cfg, out, tmp, n, devices_each, extra=()):
+    """``n`` processes of ``ivadjax train`` with ``devices_each`` host devices each."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    tmp.mkdir()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", TMPDIR=str(tmp),
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices_each}")
+    procs, logs = [], [tmp.parent / f"{tmp.name}_{i}.log" for i in range(n)]
+    dist = lambda i: ["--coordinator", f"localhost:{port}", "--num-processes", str(n),  # noqa: E731
+                      "--process-id", str(i)] if n > 1 else []
+    try:
+        for i, log in enumerate(logs):
+            with open(log, "w") as f:
+                procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "ivadjax.cli", "train", str(cfg), "--devices", "8",
+                     "--out", str(out), *dist(i), *extra], stdout=f, stderr=subprocess.STDOUT,
+                    env=env))
+        for p in procs:
+            p.wait(timeout=600)
+    finally:
+        for p in procs:
+            p.kill()
+    texts = [log.read_text() for log in logs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(t[-3000:] for t in texts)
+    return texts
+
+
+@pytest.mark.slow
+def test_train_over_two_processes_writes_one_run(tmp_path):
+    """``ivadjax train --devices 8`` over two processes of 4 host devices, joined as
+    the hosts of a cluster would be: the gate trains over all 8, process 0 alone
+    writes the run, and it equals the run of one process with 8 devices."""
+    cfg = tmp_path / "tiny.gin"
+    cfg.write_text(DISTRIBUTED_GIN)
+    two, one = tmp_path / "two", tmp_path / "one"
+    logs = _train_processes(cfg, two, tmp_path / "tmp_two", 2, 4)
+    _train_processes(cfg, one, tmp_path / "tmp_one", 1, 8)
+    assert "process 1 done; process 0 writes the run to" in logs[1]
+    assert not list((tmp_path / "tmp_two").iterdir())  # process 1's folder is gone
+    m2, m1 = (json.loads((d / "metrics.json").read_text()) for d in (two, one))
+    assert m2["devices"] == m1["devices"] == 8
+    for method in ("gate", "wta"):
+        for key in ("f1", "f1_at_50", "window"):
+            assert m2[method][key] == pytest.approx(m1[method][key], abs=1e-6), (method, key)
+    g2, g1 = (np.load(d / "models" / "gate.npz") for d in (two, one))
+    assert sorted(g2.files) == sorted(g1.files)
+    for name in g1.files:
+        if g1[name].dtype.kind == "f":
+            np.testing.assert_allclose(g2[name], g1[name], atol=1e-4, err_msg=name)

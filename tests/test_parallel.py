@@ -43,6 +43,77 @@ def test_sharded_paths_on_eight_host_devices():
     assert passed and int(passed.group(1)) >= 13 and "failed" not in res.stdout, res.stdout[-2000:]
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_sharded_paths_across_two_processes(tmp_path):
+    """Two processes of 4 host CPU devices each, joined by ``jax.distributed`` as the
+    hosts of a cluster would be: EM, k-NN and data-parallel gate training over the
+    8-device mesh that spans both equal the single-device results in each process,
+    and so do MJX rollouts split over it (against one device's rollout)."""
+    from multihost_data import EM_KW, GATE, GATE_KW, KNN_BANK, KNN_K, KNN_QUERIES, X
+
+    from ivadjax import moe
+    from ivadjax.gmm import fit_gmm
+
+    worker = Path(__file__).resolve().parent / "multidevice" / "multihost_worker.py"
+    port = _free_port()
+    logs = [tmp_path / f"process_{i}.log" for i in range(2)]
+    procs = []
+    try:
+        for i, log in enumerate(logs):
+            with open(log, "w") as f:  # a file, not a pipe: neither process can block on it
+                procs.append(subprocess.Popen([sys.executable, str(worker), str(i), "2",
+                                               str(port), str(tmp_path)],
+                                              stdout=f, stderr=subprocess.STDOUT))
+        for p in procs:
+            p.wait(timeout=600)
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n".join(
+        log.read_text()[-3000:] for log in logs)
+
+    one = fit_gmm(X, 3, key=jax.random.key(0), **EM_KW)
+    brute = KNN_QUERIES.astype(np.float64) / np.linalg.norm(KNN_QUERIES, axis=1, keepdims=True)
+    bank = KNN_BANK.astype(np.float64) / np.linalg.norm(KNN_BANK, axis=1, keepdims=True)
+    sims64 = brute @ bank.T
+    top = np.argsort(-sims64, axis=1)[:, :KNN_K]
+    gate, hist = moe.train_gate(*GATE, key=jax.random.key(1), **GATE_KW)
+    params = [np.asarray(x) for x in jax.tree.leaves(gate.params)]
+    got = [dict(np.load(tmp_path / f"process_{i}.npz")) for i in range(2)]
+    for g in got:
+        assert int(g["devices"]) == 8 and int(g["processes"]) == 2
+        assert int(g["em_n_iter"]) == int(one.n_iter)
+        for name in ("means", "covariances", "weights"):
+            np.testing.assert_allclose(g[f"em_{name}"], np.asarray(getattr(one, name)),
+                                       atol=1e-4)
+        np.testing.assert_allclose(float(g["em_log_likelihood"]), float(one.log_likelihood),
+                                   rtol=1e-6)
+        np.testing.assert_array_equal(g["knn_idx"], top)
+        np.testing.assert_allclose(g["knn_sims"], np.take_along_axis(sims64, top, 1), atol=1e-5)
+        np.testing.assert_allclose(g["gate_val_loss"], hist["val_loss"], rtol=1e-5)
+        assert int(g["gate_best_epoch"]) == hist["best_epoch"]
+        assert len(params) == len([k for k in g if k.startswith("gate_param_")])
+        for i, ref in enumerate(params):
+            np.testing.assert_allclose(g[f"gate_param_{i}"], ref, atol=1e-4)
+        # MJX rollouts split over both processes' devices against one device's (made
+        # by the first process): float32 rounding through contacts, well under the
+        # label tolerances
+        ref = got[0]
+        np.testing.assert_array_equal(g["rollout_label"], ref["rollout_one_device_label"])
+        np.testing.assert_array_equal(g["rollout_anomaly"], ref["rollout_one_device_anomaly"])
+        np.testing.assert_allclose(g["rollout_features"], ref["rollout_one_device_features"],
+                                   atol=0.05)
+    for key in got[1]:  # both processes hold the same replicated results
+        np.testing.assert_allclose(got[0][key], got[1][key], rtol=0, atol=1e-6)
+
+
 def test_rollout_mesh_needs_the_mjx_backend():
     from ivadjax import sim
 

@@ -1,8 +1,11 @@
-"""Scaling over the devices of a host with JAX's own sharding.
+"""Scaling over the devices of a host, or of several hosts, with JAX's own sharding.
 
 Every path here gives the single-device result (to float32 reduction order) on a
 ``jax.sharding.Mesh`` of N devices; ``tests/multidevice/`` checks that on 8 host CPU
-devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
+devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``). After
+``jax.distributed.initialize`` (one process per host), :func:`make_mesh` spans the
+devices of every process and the same calls run unchanged, every process calling
+them; ``tests/test_parallel.py`` checks that with two processes of 4 host devices.
 
 - :func:`make_mesh`: a one-axis mesh (axis ``"data"``) over the first N devices.
 - :func:`fit_gmm_sharded`: EM with the samples sharded over the mesh; XLA's SPMD
@@ -18,9 +21,9 @@ devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``).
   of its share and the gradients are summed across devices.
 """
 
-from ivadjax._mesh import AXIS, make_mesh, mesh_size, pad_rows, replicate, shard_rows
+from ivadjax._mesh import AXIS, make_mesh, mesh_size, pad_rows, replicate, shard_rows, to_local
 from ivadjax.parallel._em import fit_gmm_sharded
 from ivadjax.parallel._knn import knn_sharded
 
 __all__ = ["AXIS", "make_mesh", "mesh_size", "pad_rows", "shard_rows", "replicate",
-           "fit_gmm_sharded", "knn_sharded"]
+           "to_local", "fit_gmm_sharded", "knn_sharded"]

@@ -25,7 +25,9 @@ from ivadjax.sim._model import Plan, Signals, body_id, load_model
 
 @functools.lru_cache(maxsize=None)
 def _put(xml: str):
-    return mjx.put_model(load_model(xml))
+    # this process's first device: MJX's default, jax.devices()[0], belongs to the
+    # first process when a mesh spans several (jax.distributed)
+    return mjx.put_model(load_model(xml), device=jax.local_devices()[0])
 
 
 def _simulate_one(mx, substeps: int, body: int, plan: Plan) -> Signals:
@@ -83,10 +85,12 @@ def simulate(task, plans: Plan, mesh=None) -> Signals:
 
     With a ``mesh`` (``ivadjax.parallel.make_mesh``; J a multiple of its devices)
     the jobs are split over its devices: the vmapped simulator then runs as one SPMD
-    program, each device stepping its share of the jobs.
+    program, each device stepping its share of the jobs. On a mesh that spans several
+    processes (hosts), every process gets all the jobs' signals back (``to_local``
+    in ``ivadjax/_mesh.py``).
     """
-    if mesh is not None:
-        from ivadjax._mesh import shard_rows
+    if mesh is None:
+        return simulate_fn(task)(plans)
+    from ivadjax._mesh import shard_rows, to_local
 
-        plans = shard_rows(plans, mesh)
-    return simulate_fn(task)(plans)
+    return to_local(simulate_fn(task)(shard_rows(plans, mesh)))
