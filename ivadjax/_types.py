@@ -35,6 +35,7 @@ class ExpertOutput(NamedTuple):
 from typing import Optional, Tuple  # noqa: E402
 
 import flax.struct  # noqa: E402
+import jax  # noqa: E402,F401 - the annotations name jax.Array
 
 __all__.append("Episodes")
 

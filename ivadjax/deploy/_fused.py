@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any, Mapping, NamedTuple, Optional
+from typing import Mapping, NamedTuple
 
 import numpy as np
 

@@ -555,8 +555,8 @@ def _temporal_table(temporal: Mapping[str, dict], window: int) -> str:
 
 
 def _search_table(search: Mapping[str, dict], device: str) -> str:
-    head = (f"| Backbone | Bank images | Exact whole-bank search (ms/image) | Two-stage search "
-            f"(ms/image) | Device |\n|---|---|---|---|---|\n")
+    head = ("| Backbone | Bank images | Exact whole-bank search (ms/image) | Two-stage search "
+            "(ms/image) | Device |\n|---|---|---|---|---|\n")
     rows = [f"| {b} | {s['bank_images']} | {s['exact_whole_bank']:.2f} | {s['two_stage']:.2f} | {device} |"
             for b, s in search.items()]
     return head + "\n".join(rows) + "\n"
@@ -788,7 +788,7 @@ def run_patrol_study(
     write_json(os.path.join(tmp, "run.json"), {"experiment": "patrol", "task": "patrol",
                                                "conditions": ["same", "shifted"],
                                                "backbones": {b: w for b, w in backbones.items()}})
-    final = finish_run_dir(tmp, out_dir)
+    finish_run_dir(tmp, out_dir)
     log(tables["table_settings.md"])
     log(tables["table_temporal.md"])
     log(tables["table_search.md"])

@@ -131,7 +131,7 @@ def _fit(demo, dt, num_basis, a_z, b_z, a_s, reg):
     s = dmp_phase(t, tau, a_s)  # [T]
     yd = jnp.gradient(demo, dt, axis=0)
     ydd = jnp.gradient(yd, dt, axis=0)
-    y0, goal = demo[0], demo[-1]
+    goal = demo[-1]
     f_target = tau**2 * ydd - a_z * (b_z * (goal - demo) - tau * yd)  # [T, D]
     centers = jnp.exp(-a_s * jnp.linspace(0.0, 1.0, num_basis))
     widths = num_basis**1.5 / centers / a_s
