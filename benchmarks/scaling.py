@@ -56,14 +56,7 @@ from _timing import timed  # benchmarks/_timing.py
 
 def _best(fn, repeats: int) -> float:
     """Seconds of the fastest of ``repeats`` calls of ``fn`` after a first one."""
-    return _best_and_result(fn, repeats)[0]
-
-
-def _best_and_result(fn, repeats: int):
-    """``(seconds of the fastest of repeats calls after a first one, that first
-    call's result)``."""
-    times, first = timed(fn, repeats, warmup=1)
-    return min(times), first
+    return min(timed(fn, repeats)[0])
 
 
 def _mesh(n: int):
@@ -135,8 +128,8 @@ def em_rate(n: int, samples: int, iters: int, repeats: int) -> float:
     kw = dict(key=jax.random.key(4), max_iter=iters, tol=0.0, init="random")
     fn = ((lambda: fit_gmm(x, 10, **kw)) if mesh is None
           else (lambda: par.fit_gmm_sharded(x, 10, mesh=mesh, **kw)))
-    sec, g = _best_and_result(fn, repeats)  # the first fit compiles and says how many
-    return int(np.asarray(g.n_iter)) / sec  # iterations each fit runs (tol 0: max_iter)
+    times, g = timed(fn, repeats)  # the warm-up fit compiles and says how many
+    return int(np.asarray(g.n_iter)) / min(times)  # iterations each fit runs (tol 0: max_iter)
 
 
 def _efficiency(rows, key):

@@ -134,34 +134,19 @@ train_gate.batch_size = 8
 """
 
 
-def _train_processes(cfg, out, tmp, n, devices_each, extra=()):
+def _train_processes(cfg, out, tmp, n, devices_each):
     """``n`` processes of ``ivadjax train`` with ``devices_each`` host devices each."""
-    import socket
+    from multihost import free_port, run_together
 
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     tmp.mkdir()
     env = dict(os.environ, JAX_PLATFORMS="cpu", TMPDIR=str(tmp),
                XLA_FLAGS=f"--xla_force_host_platform_device_count={devices_each}")
-    procs, logs = [], [tmp.parent / f"{tmp.name}_{i}.log" for i in range(n)]
     dist = lambda i: ["--coordinator", f"localhost:{port}", "--num-processes", str(n),  # noqa: E731
                       "--process-id", str(i)] if n > 1 else []
-    try:
-        for i, log in enumerate(logs):
-            with open(log, "w") as f:
-                procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "ivadjax.cli", "train", str(cfg), "--devices", "8",
-                     "--out", str(out), *dist(i), *extra], stdout=f, stderr=subprocess.STDOUT,
-                    env=env))
-        for p in procs:
-            p.wait(timeout=600)
-    finally:
-        for p in procs:
-            p.kill()
-    texts = [log.read_text() for log in logs]
-    assert all(p.returncode == 0 for p in procs), "\n".join(t[-3000:] for t in texts)
-    return texts
+    cmds = [[sys.executable, "-m", "ivadjax.cli", "train", str(cfg), "--devices", "8",
+             "--out", str(out), *dist(i)] for i in range(n)]
+    return run_together(cmds, [tmp.parent / f"{tmp.name}_{i}.log" for i in range(n)], env=env)
 
 
 @pytest.mark.slow

@@ -43,41 +43,21 @@ def test_sharded_paths_on_eight_host_devices():
     assert passed and int(passed.group(1)) >= 13 and "failed" not in res.stdout, res.stdout[-2000:]
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        return s.getsockname()[1]
-
-
 def test_sharded_paths_across_two_processes(tmp_path):
     """Two processes of 4 host CPU devices each, joined by ``jax.distributed`` as the
     hosts of a cluster would be: EM, k-NN and data-parallel gate training over the
     8-device mesh that spans both equal the single-device results in each process,
     and so do MJX rollouts split over it (against one device's rollout)."""
-    from multihost_data import EM_KW, GATE, GATE_KW, KNN_BANK, KNN_K, KNN_QUERIES, X
+    from multihost import (EM_KW, GATE, GATE_KW, KNN_BANK, KNN_K, KNN_QUERIES, X, free_port,
+                           run_together)
 
     from ivadjax import moe
     from ivadjax.gmm import fit_gmm
 
     worker = Path(__file__).resolve().parent / "multidevice" / "multihost_worker.py"
-    port = _free_port()
-    logs = [tmp_path / f"process_{i}.log" for i in range(2)]
-    procs = []
-    try:
-        for i, log in enumerate(logs):
-            with open(log, "w") as f:  # a file, not a pipe: neither process can block on it
-                procs.append(subprocess.Popen([sys.executable, str(worker), str(i), "2",
-                                               str(port), str(tmp_path)],
-                                              stdout=f, stderr=subprocess.STDOUT))
-        for p in procs:
-            p.wait(timeout=600)
-    finally:
-        for p in procs:
-            p.kill()
-    assert all(p.returncode == 0 for p in procs), "\n".join(
-        log.read_text()[-3000:] for log in logs)
+    port = free_port()
+    run_together([[sys.executable, str(worker), str(i), "2", str(port), str(tmp_path)]
+                  for i in range(2)], [tmp_path / f"process_{i}.log" for i in range(2)])
 
     one = fit_gmm(X, 3, key=jax.random.key(0), **EM_KW)
     brute = KNN_QUERIES.astype(np.float64) / np.linalg.norm(KNN_QUERIES, axis=1, keepdims=True)

@@ -25,7 +25,7 @@ jax.distributed.initialize(f"localhost:{port}", num_processes=nproc, process_id=
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from multihost_data import (EM_KW, GATE, GATE_KW, KNN_BANK, KNN_K, KNN_QUERIES,  # noqa: E402
+from multihost import (EM_KW, GATE, GATE_KW, KNN_BANK, KNN_K, KNN_QUERIES,  # noqa: E402
                             ROLLOUT_KW, X)
 
 from ivadjax import moe, parallel as par, sim  # noqa: E402
