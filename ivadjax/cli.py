@@ -44,12 +44,17 @@ def _add_processes(p: argparse.ArgumentParser) -> None:
                    help="how many processes take part (one per host)")
     g.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="this process's number, 0 to N-1; process 0 writes the results")
+    g.add_argument("--join-timeout", type=float, default=300.0, metavar="SECONDS",
+                   help="how long the processes wait for each other to start (default 300)")
 
 
-def _join_processes(args) -> Optional[int]:
-    """Joins a run of several processes (``jax.distributed.initialize``) before JAX
+def _join_processes(args, taken: Optional[str] = None) -> Optional[int]:
+    """Joins a run of several processes (``ivadjax.parallel.join_processes``: every
+    process checks in with process 0, then ``jax.distributed.initialize``) before JAX
     starts, so that ``--devices N`` counts the devices of all of them. Returns this
-    process's number, or ``None`` when the run has one process."""
+    process's number, or ``None`` when the run has one process. ``taken``: the
+    results folder, when it already holds a run, which stops process 0 (without
+    --overwrite) before it keeps the others waiting."""
     given = (args.coordinator, args.num_processes, args.process_id)
     if all(v is None for v in given):
         return None
@@ -64,19 +69,24 @@ def _join_processes(args) -> Optional[int]:
     if args.devices is None:
         raise ValueError("--coordinator runs one experiment over the devices of every "
                          "process: give --devices N, N counting the devices of all of them")
-    import jax
+    if not args.join_timeout > 0:
+        raise ValueError(f"--join-timeout must be > 0 seconds, got {args.join_timeout}")
+    if taken and args.process_id == 0 and not args.overwrite:
+        raise ValueError(f"{taken!r} holds an earlier run; choose another --out or pass "
+                         "--overwrite (the other processes stop at the join timeout)")
+    from ivadjax.parallel import join_processes
 
-    # CPU processes exchange their collectives through gloo (GPUs use NCCL regardless)
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
     try:
-        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
-    except Exception as err:  # noqa: BLE001 - a connection failure, said in one line
+        return join_processes(args.coordinator, args.num_processes, args.process_id,
+                              timeout=args.join_timeout)
+    except ValueError as err:  # the rendezvous's messages start with "coordinator"
+        msg = str(err)
+        raise ValueError("--" + msg if msg.startswith("coordinator") else msg) from None
+    except Exception as err:  # noqa: BLE001 - a failure of JAX's own join, said in one line
         first = (str(err).strip().splitlines() or [""])[0][:200]
         raise ValueError(f"--coordinator {args.coordinator}: could not join the "
                          f"{args.num_processes} processes ({type(err).__name__}: {first})"
                          ) from None
-    return jax.process_index()
 
 
 @contextlib.contextmanager
@@ -154,7 +164,8 @@ def _cmd_demo(args) -> int:
         return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap,
                            args.devices)
 
-    process = _join_processes(args)
+    done = os.path.exists(os.path.join(args.out, "metrics.json"))
+    process = _join_processes(args, args.out if done else None)
     with _results_folder(args.out, process) as out:
         _demo.run_demo(out, run_task, tasks=args.tasks, overwrite=args.overwrite)
     if process:
@@ -166,7 +177,7 @@ def _cmd_demo(args) -> int:
 
 def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
-    process = _join_processes(args)
+    process = _join_processes(args, out if os.path.isdir(out) and os.listdir(out) else None)
     with _results_folder(out, process) as where:
         _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)],
                     where, args.overwrite, args.mcap, args.devices)

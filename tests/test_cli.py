@@ -109,6 +109,14 @@ def test_train_runs_a_config(tmp_path, capsys):
       "--devices", "2"], "--process-id must be in [0, 1] (--num-processes 2), got 2"),
     (["train", "experiments/moe/quick.gin", "--coordinator", "localhost:1", "--num-processes",
       "2", "--process-id", "0"], "give --devices N, N counting the devices of all of them"),
+    (["demo", "--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "1",
+      "--devices", "2", "--join-timeout", "1"],
+     "--coordinator localhost:1: no process 0 answered there within the join timeout"),
+    (["demo", "--coordinator", "localhost", "--num-processes", "2", "--process-id", "1",
+      "--devices", "2"], "--coordinator must be 'HOST:PORT'"),
+    (["train", "experiments/moe/quick.gin", "--coordinator", "localhost:1", "--num-processes",
+      "2", "--process-id", "1", "--devices", "2", "--join-timeout", "0"],
+     "--join-timeout must be > 0 seconds, got 0.0"),
 ])
 def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -118,6 +126,18 @@ def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
                            os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+def test_process_zero_stops_before_the_check_in_when_its_out_holds_a_run(tmp_path):
+    (tmp_path / "run.json").write_text("{}")
+    r = subprocess.run([sys.executable, "-m", "ivadjax.cli", "train", "experiments/moe/quick.gin",
+                        "--coordinator", "localhost:1", "--num-processes", "2", "--process-id",
+                        "0", "--devices", "2", "--out", str(tmp_path)],
+                       capture_output=True, text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert f"{str(tmp_path)!r} holds an earlier run; choose another --out" in r.stderr
+    assert (tmp_path / "run.json").read_text() == "{}"
 
 
 DISTRIBUTED_GIN = """include 'moe/base.gin'

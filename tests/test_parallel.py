@@ -100,3 +100,68 @@ def test_rollout_mesh_needs_the_mjx_backend():
     with pytest.raises(ValueError, match="backend='mjx'"):
         sim.rollout(sim.make_task("box_grasp"), jax.random.key(0), 1, backend="native",
                     mesh=par.make_mesh(1))
+
+
+def _rendezvous_all(port, specs, timeout=20.0):
+    """``rendezvous`` of every ``(num_processes, process_id)`` in ``specs`` at once, each
+    in a thread; returns what each ended with (None, or its error's message)."""
+    import threading
+
+    from ivadjax.parallel._join import rendezvous
+
+    out = {}
+
+    def one(i, n, pid):
+        try:
+            out[i] = rendezvous(f"localhost:{port}", n, pid, timeout=timeout)
+        except ValueError as err:
+            out[i] = str(err)
+
+    threads = [threading.Thread(target=one, args=(i, *s)) for i, s in enumerate(specs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout + 10)
+    assert not any(t.is_alive() for t in threads)
+    return [out[i] for i in range(len(specs))]
+
+
+def test_processes_check_in_before_jax_joins_them():
+    from multihost import free_port
+
+    # three processes, started in any order: process 0 last
+    assert _rendezvous_all(free_port(), [(3, 2), (3, 1), (3, 0)]) == [None, None, None]
+    # the port is free again afterwards (JAX's coordinator takes it next)
+    assert _rendezvous_all(free_port(), [(2, 0), (2, 1)]) == [None, None]
+
+
+def test_rendezvous_errors_are_one_line():
+    import socket
+
+    from multihost import free_port
+
+    from ivadjax.parallel._join import rendezvous
+
+    port = free_port()
+    alone = _rendezvous_all(port, [(2, 1)], timeout=1.0)[0]
+    assert f"coordinator localhost:{port}: no process 0 answered" in alone
+    assert _rendezvous_all(port, [(3, 0), (3, 2)], timeout=1.5)[0] == (
+        f"coordinator localhost:{port}: process(es) 1 of 3 did not check in within the "
+        "join timeout")
+    # a count that differs, and a number given twice: every process that checked in hears it
+    counts = _rendezvous_all(free_port(), [(2, 0), (3, 1)])
+    assert all("process 1 counts 3 processes, process 0 counts 2" in m for m in counts)
+    twice = _rendezvous_all(free_port(), [(3, 0), (3, 1), (3, 1)], timeout=3.0)
+    assert "two processes have the process id 1" in twice[0]
+    assert all("two processes have the process id 1" in m for m in twice[1:])
+    with socket.create_server(("", port)):  # the port is taken
+        assert "process 0 cannot listen on port" in _rendezvous_all(port, [(2, 0)])[0]
+    for bad, msg in [(dict(coordinator="localhost"), "HOST:PORT"),
+                     (dict(coordinator="localhost:0"), "port in 1-65535"),
+                     (dict(coordinator="localhost:x"), "port in 1-65535"),
+                     (dict(num_processes=0), "num_processes"),
+                     (dict(process_id=2), r"process_id must be in \[0, 1\]"),
+                     (dict(timeout=0), "timeout")]:
+        kw = dict(coordinator=f"localhost:{port}", num_processes=2, process_id=1, timeout=1.0)
+        with pytest.raises(ValueError, match=msg):
+            rendezvous(**{**kw, **bad})

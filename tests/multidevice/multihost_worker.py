@@ -1,7 +1,8 @@
 """One process of a multi-process JAX program on this machine, as on several hosts.
 
 ``tests/test_parallel.py`` starts ``NPROC`` of these, each with 4 host CPU devices,
-joined by ``jax.distributed.initialize`` (CPU collectives over gloo), so that
+joined by ``ivadjax.parallel.join_processes`` (each checks in with process 0, then
+``jax.distributed.initialize``; CPU collectives over gloo), so that
 ``make_mesh()`` spans the devices of every process. Each process runs the same
 sharded calls (EM, k-NN, data-parallel gate training, MJX rollouts) and writes what it got to
 ``OUT_DIR/process_<id>.npz`` for the test to compare with the single-device results.
@@ -18,9 +19,9 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 
 import jax  # noqa: E402
 
-jax.config.update("jax_cpu_collectives_implementation", "gloo")
-jax.distributed.initialize(f"localhost:{port}", num_processes=nproc, process_id=pid,
-                           initialization_timeout=120)
+from ivadjax.parallel import join_processes  # noqa: E402
+
+assert join_processes(f"localhost:{port}", nproc, pid, timeout=120) == pid
 
 import numpy as np  # noqa: E402
 
