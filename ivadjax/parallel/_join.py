@@ -56,7 +56,11 @@ def _line(sock: socket.socket, deadline: float) -> str:
 def _serve(port: int, coordinator: str, num_processes: int, deadline: float) -> None:
     """Process 0: wait for every other process, check what each says, answer all."""
     try:
-        server = socket.create_server(("", port))
+        if socket.has_dualstack_ipv6():  # IPv4 and IPv6, as JAX's coordinator listens
+            server = socket.create_server(("", port), family=socket.AF_INET6,
+                                          dualstack_ipv6=True)
+        else:
+            server = socket.create_server(("", port))
     except OSError as err:
         raise ValueError(f"coordinator {coordinator}: process 0 cannot listen on port "
                          f"{port} ({err.strerror or err}); choose a free port") from None
