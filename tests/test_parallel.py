@@ -127,12 +127,17 @@ def _rendezvous_all(port, specs, timeout=20.0):
 
 
 def test_processes_check_in_before_jax_joins_them():
+    import socket
+
     from multihost import free_port
 
+    port = free_port()
     # three processes, started in any order: process 0 last
-    assert _rendezvous_all(free_port(), [(3, 2), (3, 1), (3, 0)]) == [None, None, None]
-    # the port is free again afterwards (JAX's coordinator takes it next)
-    assert _rendezvous_all(free_port(), [(2, 0), (2, 1)]) == [None, None]
+    assert _rendezvous_all(port, [(3, 2), (3, 1), (3, 0)]) == [None, None, None]
+    # the same port is free again afterwards, for JAX's coordinator to listen on
+    with socket.create_server(("", port)):
+        pass
+    assert _rendezvous_all(port, [(2, 0), (2, 1)]) == [None, None]
 
 
 def test_rendezvous_errors_are_one_line():
