@@ -12,9 +12,14 @@ from __future__ import annotations
 import os
 from typing import Callable, Sequence
 
-__all__ = ["run_demo", "TASKS"]
+__all__ = ["run_demo", "has_results", "TASKS"]
 
 TASKS = ("box_grasp", "pour")
+
+
+def has_results(out_dir: str) -> bool:
+    """Whether ``out_dir`` holds the combined results of an earlier demo."""
+    return os.path.exists(os.path.join(out_dir, "metrics.json"))
 
 
 def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
@@ -37,7 +42,7 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
     if not tasks:
         raise ValueError("tasks must name at least one task")
     combined = os.path.join(out_dir, "metrics.json")
-    if os.path.exists(combined) and not overwrite:
+    if has_results(out_dir) and not overwrite:
         raise ValueError(f"{out_dir!r} holds earlier demo results; choose another --out or "
                          "pass --overwrite")
     results = {t: run_task(t, os.path.join(out_dir, t)) for t in tasks}

@@ -164,8 +164,7 @@ def _cmd_demo(args) -> int:
         return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap,
                            args.devices)
 
-    done = os.path.exists(os.path.join(args.out, "metrics.json"))
-    process = _join_processes(args, args.out if done else None)
+    process = _join_processes(args, args.out if _demo.has_results(args.out) else None)
     with _results_folder(args.out, process) as out:
         _demo.run_demo(out, run_task, tasks=args.tasks, overwrite=args.overwrite)
     if process:
@@ -177,7 +176,9 @@ def _cmd_demo(args) -> int:
 
 def _cmd_train(args) -> int:
     out = args.out or os.path.join("runs", os.path.splitext(os.path.basename(args.config))[0])
-    process = _join_processes(args, out if os.path.isdir(out) and os.listdir(out) else None)
+    from ivadjax.pipeline._runs import run_dir_taken
+
+    process = _join_processes(args, out if run_dir_taken(out) else None)
     with _results_folder(out, process) as where:
         _run_config([args.config, *args.gin], [*args.gin_param, *_seed_binding(args.seed)],
                     where, args.overwrite, args.mcap, args.devices)

@@ -5,7 +5,8 @@ Every path here gives the single-device result (to float32 reduction order) on a
 devices (``XLA_FLAGS=--xla_force_host_platform_device_count=8``). After
 :func:`join_processes` (``jax.distributed.initialize``, one process per host),
 :func:`make_mesh` spans the devices of every process and the same calls run
-unchanged, every process calling them; ``tests/test_parallel.py`` checks that with two processes of 4 host devices.
+unchanged, every process calling them; ``tests/test_parallel.py`` checks that with
+two processes of 4 host devices.
 
 - :func:`join_processes`: every process checks in with process 0 over TCP (one-line
   errors for an unreachable coordinator, a missing process, a count that differs),

@@ -31,8 +31,8 @@ import numpy as np
 
 from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
 
-__all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "prepare_run_dir",
-           "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
+__all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "run_dir_taken",
+           "prepare_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
 
 RUN_FORMAT = 1
 
@@ -78,14 +78,21 @@ def write_json(path: str, obj) -> None:
     atomic_write_bytes(path, json.dumps(_json_safe(obj), indent=2).encode())
 
 
+def run_dir_taken(out_dir: str) -> bool:
+    """Whether ``out_dir`` exists and is not empty: writing a run there would replace
+    what it holds (``NotADirectoryError`` if it is a file)."""
+    return os.path.exists(out_dir) and bool(os.listdir(out_dir))
+
+
 def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
     """A fresh temporary folder beside ``out_dir`` to write a run into.
 
     Raises:
-        ValueError: ``out_dir`` exists and is not empty, and ``overwrite`` is False.
+        ValueError: ``out_dir`` exists and is not empty (:func:`run_dir_taken`), and
+            ``overwrite`` is False.
     """
     out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and os.listdir(out_dir) and not overwrite:
+    if run_dir_taken(out_dir) and not overwrite:
         raise ValueError(f"out_dir {out_dir!r} exists and is not empty; choose another folder "
                          "or pass overwrite (--overwrite) to replace it")
     parent = os.path.dirname(out_dir)
