@@ -12,11 +12,13 @@ H100 SXM, 3.35 TB/s HBM and 60 TFLOP/s float32 without tensor cores; pass your
 device's). The batched case fits B independent mixtures at once (``jax.vmap`` over
 B skills of n samples each, as ``fit_skill_gmr`` does) against a Python loop of B
 gmmx fits. ``--variants`` also times the other E-step forms of ivadjax (private
-switch; the default is chosen per platform).
+switch; the default is chosen per platform), and ``--chunks`` the default fit with
+other sample-chunk lengths (the private ``_CHUNK``, 32768 by default).
 
     python benchmarks/gmm.py                                  # N=100k, D=9, K=10
     python benchmarks/gmm.py --n 20000 --repeats 3 --batch 8  # quick, CPU
     python benchmarks/gmm.py --n 100000 1000000 10000000 --variants --json em.json
+    python benchmarks/gmm.py --n 1000000 --chunks 8192 131072 1048576 --batch 0
 """
 
 from __future__ import annotations
@@ -86,6 +88,20 @@ def bench_ivadjax(x, k, iters, repeats, estep=None):
         jax.block_until_ready(g.means)
 
     return per_iteration(run, iters, repeats)
+
+
+def bench_chunk(x, k, iters, repeats, chunk):
+    """The default fit with samples laid out in chunks of ``chunk`` (private constant)."""
+    from ivadjax.gmm import _em
+
+    saved = _em._CHUNK
+    _em._CHUNK = chunk
+    jax.clear_caches()  # the layout is read when _fit is traced
+    try:
+        return bench_ivadjax(x, k, iters, repeats)
+    finally:
+        _em._CHUNK = saved
+        jax.clear_caches()
 
 
 def _gmmx_start(x, k):
@@ -206,6 +222,8 @@ def main(argv=None):
     p.add_argument("--no-gmmx", action="store_true")
     p.add_argument("--variants", action="store_true",
                    help="also time ivadjax's other E-step forms (rows, planes, gemm)")
+    p.add_argument("--chunks", type=int, nargs="*", default=[],
+                   help="also time the default fit with these sample-chunk lengths")
     p.add_argument("--batch", type=int, default=64, help="fits in the batched case (0: skip)")
     p.add_argument("--batch-n", type=int, default=5000, help="samples per batched fit")
     p.add_argument("--batch-iters", type=int, default=20)
@@ -238,6 +256,10 @@ def main(argv=None):
             for estep in ("rows", "planes", "gemm"):
                 t = bench_ivadjax(x, args.k, args.iters, args.repeats, estep=estep)
                 part.append(_row(case, f"ivadjax E-step {estep}", t, ours, fl, peaks))
+        for chunk in args.chunks:
+            part.append(_row(case, f"ivadjax chunks of {chunk:,}",
+                             bench_chunk(x, args.k, args.iters, args.repeats, chunk),
+                             ours, fl, peaks))
         if not args.no_gmmx:
             part.append(_row(case, "gmmx EMFitter", bench_gmmx(x, args.k, args.iters,
                                                                args.repeats), ours, fl, peaks))

@@ -248,9 +248,14 @@ def test_stream_scorer_matches_batch_and_compiles_once(small_bank_data):
         m, s = scorer(q_p[b], q_g[b])
         np.testing.assert_allclose(np.asarray(m), np.asarray(maps[b]), atol=1e-6)
         np.testing.assert_allclose(float(s), float(scores[b]), atol=1e-6)
+    # Host arrays in float64 are converted inside the step: same result, same executable.
+    m, _ = scorer(np.asarray(q_p[0], np.float64), np.asarray(q_g[0], np.float64))
+    np.testing.assert_allclose(np.asarray(m), np.asarray(maps[0]), atol=1e-6)
     assert scorer.step._cache_size() == 1
     with pytest.raises(ValueError, match="patches"):
         scorer(q_p[0][:5], q_g[0])
+    with pytest.raises(ValueError, match="global_feature"):
+        scorer(q_p[0], q_g[0][:3])
 
 
 def test_box_filter_matches_opencv():

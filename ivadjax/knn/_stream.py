@@ -6,6 +6,7 @@ from typing import Callable, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ivadjax.knn._bank import Bank
 from ivadjax.knn._score import _finish, _two_stage_single, check_score_args
@@ -25,7 +26,7 @@ class StreamScorer(NamedTuple):
     Attributes:
         bank: the bank, passed to the compiled function as an argument (not
             baked in as a constant).
-        step: the jitted ``(bank, patches [P, C], global [G]) -> (map, score)``.
+        step: the jitted ``(bank, patches [P, C] or [h, w, C], global [G]) -> (map, score)``.
         num_patches: static ``P``.
         channels: static ``C``.
         global_dim: static ``G``.
@@ -38,14 +39,15 @@ class StreamScorer(NamedTuple):
     global_dim: int
 
     def __call__(self, patches, global_feature):
-        patches = jnp.asarray(patches, jnp.float32).reshape(-1, patches.shape[-1])
-        if patches.shape != (self.num_patches, self.channels):
+        # Shapes are checked on the host and every conversion happens inside the
+        # compiled step: no eager device operation per frame.
+        shape, gshape = np.shape(patches), np.shape(global_feature)
+        if len(shape) < 2 or shape[-1] != self.channels or int(np.prod(shape[:-1])) != self.num_patches:
             raise ValueError(
-                f"patches must have {self.num_patches} patches of C={self.channels}, got shape {patches.shape}"
+                f"patches must have {self.num_patches} patches of C={self.channels}, got shape {shape}"
             )
-        global_feature = jnp.asarray(global_feature, jnp.float32)
-        if global_feature.shape != (self.global_dim,):
-            raise ValueError(f"global_feature must be [G={self.global_dim}], got shape {global_feature.shape}")
+        if gshape != (self.global_dim,):
+            raise ValueError(f"global_feature must be [G={self.global_dim}], got shape {gshape}")
         return self.step(self.bank, patches, global_feature)
 
 
@@ -86,6 +88,8 @@ def make_stream_scorer(
     refine = int(refine)
 
     def one(bank_, q, g):
+        q = jnp.reshape(jnp.asarray(q, jnp.float32), (p, bank.channels))
+        g = jnp.asarray(g, jnp.float32)
         if mode == "two_stage":
             ps = _two_stage_single(bank_.patches, bank_.global_features, q, g, k=k, top_images=top_images)
         else:
