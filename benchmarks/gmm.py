@@ -13,7 +13,8 @@ device's). The batched case fits B independent mixtures at once (``jax.vmap`` ov
 B skills of n samples each, as ``fit_skill_gmr`` does) against a Python loop of B
 gmmx fits. ``--variants`` also times the other E-step forms of ivadjax (private
 switch; the default is chosen per platform), and ``--chunks`` the default fit with
-other sample-chunk lengths (the private ``_CHUNK``, 32768 by default).
+other sample-chunk lengths (private switch; the default is 32768 samples on a CPU
+and 8192 on an accelerator).
 
     python benchmarks/gmm.py                                  # N=100k, D=9, K=10
     python benchmarks/gmm.py --n 20000 --repeats 3 --batch 8  # quick, CPU
@@ -71,37 +72,24 @@ def per_iteration(run, iters: int, repeats: int) -> float:
     return max(tn - t1, 1e-9) / iters
 
 
-def bench_ivadjax(x, k, iters, repeats, estep=None):
+def bench_ivadjax(x, k, iters, repeats, estep=None, chunk=None):
     from ivadjax.gmm import _em, fit_gmm
 
     xj = jax.device_put(x)
     key = jax.random.key(0)
 
     def run(n_iter):
-        if estep is None:
+        if estep is None and chunk is None:
             g = fit_gmm(xj, k, key=key, max_iter=n_iter, tol=0.0)
-        else:  # the same fit with another E-step form (private switch)
+        else:  # the same fit with another E-step form or chunk length (private switches)
             w = jax.numpy.ones(x.shape[0], x.dtype)
             g = _em._fit(xj, w, key, jax.numpy.float32(0.0), jax.numpy.float32(1e-6), k=k,
                          covariance_type="full", max_iter=n_iter, init="kmeans++", fixed=True,
-                         block=_em._block_size(xj), estep=estep)
+                         block=_em._block_size(xj), estep=estep or "auto",
+                         chunk=chunk or _em._chunk_length(xj))
         jax.block_until_ready(g.means)
 
     return per_iteration(run, iters, repeats)
-
-
-def bench_chunk(x, k, iters, repeats, chunk):
-    """The default fit with samples laid out in chunks of ``chunk`` (private constant)."""
-    from ivadjax.gmm import _em
-
-    saved = _em._CHUNK
-    _em._CHUNK = chunk
-    jax.clear_caches()  # the layout is read when _fit is traced
-    try:
-        return bench_ivadjax(x, k, iters, repeats)
-    finally:
-        _em._CHUNK = saved
-        jax.clear_caches()
 
 
 def _gmmx_start(x, k):
@@ -258,7 +246,7 @@ def main(argv=None):
                 part.append(_row(case, f"ivadjax E-step {estep}", t, ours, fl, peaks))
         for chunk in args.chunks:
             part.append(_row(case, f"ivadjax chunks of {chunk:,}",
-                             bench_chunk(x, args.k, args.iters, args.repeats, chunk),
+                             bench_ivadjax(x, args.k, args.iters, args.repeats, chunk=chunk),
                              ours, fl, peaks))
         if not args.no_gmmx:
             part.append(_row(case, "gmmx EMFitter", bench_gmmx(x, args.k, args.iters,

@@ -6,6 +6,7 @@ Run from the repository root:
     python benchmarks/knn.py --gpu-sweep     # per-image latency for banks of 10k .. 1M patches
     python benchmarks/knn.py --torch-sweep   # exact search and two-stage scoring vs PyTorch,
                                              # banks of 10k .. 10M patches, on the default device
+    python benchmarks/knn.py --breakdown     # where the two-stage time per image goes
 
 Peers that are not importable (faiss on the GPU image, torch on a CPU machine) are
 skipped with a printed note. ``--json PATH`` writes the rows of the torch sweep.
@@ -362,6 +363,52 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         print(f"wrote {json_path}")
 
 
+def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, images):
+    """Milliseconds of each part of the two-stage score of one image, banks of ``images``.
+
+    Each part is its own compiled function, so each includes one dispatch from the
+    host; the empty compiled call is that floor.
+    """
+    from jax import lax
+
+    from ivadjax.knn._score import _two_stage_single, box_filter
+    from ivadjax.knn._search import tile_top_k
+
+    side = int(np.sqrt(p))
+    print(f"\ntwo-stage score of one image, parts timed alone (best of {repeats}; P={p}, C={c}, "
+          f"k={k}, top_images={top_images}; {jax.devices()[0].device_kind})")
+    names = ("stream scorer call", "its compiled step", "two-stage patch scores",
+             "stage 1 (global similarity + top-k)", "stage 1 + gather + similarity GEMM",
+             "patch top-k, block maxima (tile_top_k)", "patch top-k, lax.top_k",
+             "box filter", "empty compiled call")
+    print(f"{'part':<40s}" + "".join(f"{f'{n:,} images':>16s}" for n in images))
+    cols = []
+    for n in images:
+        kk = jax.random.split(jax.random.fold_in(jax.random.key(0), n), 4)
+        bp = _l2n(jax.random.normal(kk[0], (n, p, c), jnp.float32))
+        bg = _l2n(jax.random.normal(kk[1], (n, c), jnp.float32))
+        q = jax.random.normal(kk[2], (p, c), jnp.float32)
+        g = bg[0] + 0.1
+        s = jax.random.normal(kk[3], (p, top_images * p), jnp.float32)
+        m = s[:1, :p].reshape(1, side, side)
+        bank = K.Bank(bp, bg, grid=(side, side))
+        scorer = K.make_stream_scorer(bank, k=k, top_images=top_images)
+        scores = jax.jit(lambda bp, bg, q, g: _two_stage_single(bp, bg, q, g, k=k, top_images=top_images))
+        stage1 = jax.jit(lambda bg, g: lax.top_k(bg @ g, top_images)[1])
+        gathered = jax.jit(lambda bp, bg, q, g: q @ bp[lax.top_k(bg @ g, top_images)[1]].reshape(-1, c).T)
+        blocks = jax.jit(lambda s: tile_top_k(s, k))
+        plain = jax.jit(lambda s: lax.top_k(s, k))
+        box = jax.jit(lambda m: box_filter(m, 3))
+        empty = jax.jit(lambda x: x + 1)
+        sync = jax.block_until_ready
+        calls = (lambda: scorer(q, g), lambda: scorer.step(bank, q, g), lambda: scores(bp, bg, q, g),
+                 lambda: stage1(bg, g), lambda: gathered(bp, bg, q, g), lambda: blocks(s),
+                 lambda: plain(s), lambda: box(m), lambda: empty(g))
+        cols.append([_time_calls(f, sync, repeats) * 1e3 for f in calls])
+    for i, name in enumerate(names):
+        print(f"{name:<40s}" + "".join(f"{col[i]:16.3f}" for col in cols))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bank", type=int, default=39_200, help="bank rows for the search table")
@@ -385,6 +432,10 @@ def main(argv=None):
                     help="bank sizes (patches) for --torch-sweep")
     ap.add_argument("--torch-queries", type=int, default=1568, help="queries of the --torch-sweep search")
     ap.add_argument("--json", default=None, help="write the --torch-sweep rows to this JSON file")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="time the parts of the two-stage score of one image")
+    ap.add_argument("--breakdown-images", type=str, default="1000,20000",
+                    help="bank images for --breakdown")
     args = ap.parse_args(argv)
 
     cores = os.cpu_count()
@@ -395,6 +446,10 @@ def main(argv=None):
         f"python {platform.python_version()}, {cores} cores, "
         f"faiss {faiss.__version__ + f' ({faiss.omp_get_max_threads()} threads)' if faiss is not None else 'not installed'}"
     )
+    if args.breakdown:
+        images = [int(s) for s in args.breakdown_images.split(",")]
+        two_stage_breakdown(args.dim, 196, args.k, args.top_images, max(args.repeats, 20), images)
+        return
     if args.torch_sweep:
         sizes = [int(s) for s in args.torch_sizes.split(",")]
         torch_sweep(args.dim, 196, args.k, args.top_images, args.torch_queries, args.repeats, sizes, args.json)

@@ -114,10 +114,13 @@ def test_tight_far_cluster_uses_exact_covariance():
 
 
 @pytest.mark.parametrize("options", [dict(estep="planes"), dict(estep="gemm"),
-                                     dict(estep="planes", block=4)])
+                                     dict(estep="planes", block=4),
+                                     dict(estep="planes", block=4, chunk=128)])
 def test_em_kernel_forms_agree(options):
-    # The E-step forms (rows on CPUs, planes on GPUs, GEMM for large D) and the
-    # blocked convergence check (GPUs) give the fit of the default form.
+    # The E-step forms (rows on CPUs, planes on GPUs, GEMM for large D), the
+    # blocked convergence check (GPUs) and a layout of several short chunks (as on
+    # GPUs: here 4 chunks of 128, the last padded with zero weights) give the fit
+    # of the default form (one chunk).
     x = separated_data(6, 150, 3, 3)
     w = np.ones(len(x), np.float32)
     args = (x, w, jax.random.key(2), np.float32(1e-4), np.float32(1e-6))

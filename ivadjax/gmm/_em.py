@@ -90,14 +90,19 @@ def _kmeans_pp_resp(key, x: jax.Array, w: jax.Array, k: int) -> jax.Array:
 # one float32 sum over all N, which keeps its rounding small at N = 10M (float32
 # accumulation over millions of terms loses several digits of N_k).
 _CHUNK = 32768
+# On an accelerator the chunks are shorter: the C partial sums are C independent
+# products, and more of them keep more of the card busy. Measured on an H200 at
+# N = 1M (benchmarks/gmm.py --chunks): 1.78 ms per iteration in chunks of 32768
+# (31 chunks), 0.32 ms in chunks of 8192 (123 chunks).
+_ACCELERATOR_CHUNK = 8192
 # Up to this many features the small-D kernels below are used (planes E-step,
 # moment-feature M-step, unrolled Cholesky); above it, batched matrix products.
 _MAX_SMALL_DIMS = 16
 
 
-def _chunking(n: int) -> tuple[int, int]:
-    """``(C, L)``: the fewest chunks of at most ``_CHUNK`` samples, L a multiple of 128."""
-    c = -(-n // _CHUNK)
+def _chunking(n: int, chunk: int = _CHUNK) -> tuple[int, int]:
+    """``(C, L)``: the fewest chunks of at most ``chunk`` samples, L a multiple of 128."""
+    c = -(-n // chunk)
     if c == 1:
         return 1, n
     length = -(-n // c)
@@ -426,9 +431,10 @@ def _iterate(step, state, max_iter: int, block: int, fixed: bool):
 
 
 @functools.partial(jax.jit, static_argnames=("k", "covariance_type", "max_iter", "init",
-                                             "fixed", "block", "estep"))
+                                             "fixed", "block", "estep", "chunk"))
 def _fit(x, w, key, tol, reg_covar, *, k: int, covariance_type: str, max_iter: int,
-         init: str, fixed: bool = False, block: int = 1, estep: str = "auto") -> GMM:
+         init: str, fixed: bool = False, block: int = 1, estep: str = "auto",
+         chunk: int = _CHUNK) -> GMM:
     n, d = x.shape
     if estep != "auto" and estep not in _ESTEPS:
         raise ValueError(f"estep must be 'auto' or one of {_ESTEPS}, got {estep!r}")
@@ -439,7 +445,7 @@ def _fit(x, w, key, tol, reg_covar, *, k: int, covariance_type: str, max_iter: i
     small = d <= _MAX_SMALL_DIMS
     if estep == "auto":
         estep = "gemm" if not small else "rows" if block == 1 else "planes"
-    c, length = _chunking(n)
+    c, length = _chunking(n, chunk)
     xt = _to_planes(xc, c, length)  # [C, D, L]
     wt = _to_planes(w, c, length)  # [C, L], zero on the padding
     feats = _moment_features(xt) if small else None  # [C, L, F], fixed for the whole fit
@@ -526,7 +532,8 @@ def fit_gmm(x, num_components: int, *, key, covariance_type: str = "full",
         x, num_components, key=key, covariance_type=covariance_type, max_iter=max_iter,
         tol=tol, reg_covar=reg_covar, init=init, weights=weights)
     return _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
-                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x))
+                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x),
+                chunk=_chunk_length(x))
 
 
 def _checked(x, num_components, *, key, covariance_type, max_iter, tol, reg_covar, init,
@@ -571,7 +578,15 @@ def _checked(x, num_components, *, key, covariance_type, max_iter, tol, reg_cova
 _ACCELERATOR_BLOCK = 4
 
 
+def _platform(x) -> str:
+    return (next(iter(x.devices())).platform if is_concrete(x) and hasattr(x, "devices")
+            else jax.default_backend())
+
+
 def _block_size(x) -> int:
-    platform = (next(iter(x.devices())).platform if is_concrete(x) and hasattr(x, "devices")
-                else jax.default_backend())
-    return 1 if platform == "cpu" else _ACCELERATOR_BLOCK
+    return 1 if _platform(x) == "cpu" else _ACCELERATOR_BLOCK
+
+
+def _chunk_length(x) -> int:
+    """Samples per chunk of the data layout on ``x``'s platform (see ``_CHUNK``)."""
+    return _CHUNK if _platform(x) == "cpu" else _ACCELERATOR_CHUNK

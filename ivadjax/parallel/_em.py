@@ -80,10 +80,12 @@ def _e_step(gmm, xt, wt, estep):
 
 
 @functools.partial(jax.jit, static_argnames=("mesh", "k", "covariance_type", "max_iter",
-                                             "init", "fixed", "block"))
+                                             "init", "fixed", "block", "chunk"))
 def _fit(x, w, key, tol, reg_covar, *, mesh, k, covariance_type, max_iter, init, fixed,
-         block):
+         block, chunk=None):
     from ivadjax.gmm import _em as G
+
+    chunk = chunk or G._CHUNK  # samples per chunk of each device's block
 
     d = x.shape[1]
     rows = NamedSharding(mesh, P(AXIS, None))
@@ -99,7 +101,7 @@ def _fit(x, w, key, tol, reg_covar, *, mesh, k, covariance_type, max_iter, init,
     estep = "gemm" if not small else "rows" if block == 1 else "planes"
 
     def local(xc, w, resp0, tol, reg_covar):  # this device's block of samples
-        c, length = G._chunking(xc.shape[0])
+        c, length = G._chunking(xc.shape[0], chunk)
         xt = G._to_planes(xc, c, length)
         wt = G._to_planes(w, c, length)
         feats = G._moment_features(xt) if small else None
@@ -168,4 +170,4 @@ def fit_gmm_sharded(x, num_components: int, *, key, mesh: Mesh, covariance_type:
     wp, _ = pad_rows(w, n)
     return _fit(shard_rows(xp, mesh), shard_rows(wp, mesh), key, tol, reg_covar, mesh=mesh,
                 k=k, covariance_type=covariance_type, max_iter=max_iter, init=init,
-                fixed=fixed, block=G._block_size(x))
+                fixed=fixed, block=G._block_size(x), chunk=G._chunk_length(x))
