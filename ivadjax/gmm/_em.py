@@ -92,7 +92,7 @@ def _kmeans_pp_resp(key, x: jax.Array, w: jax.Array, k: int) -> jax.Array:
 _CHUNK = 32768
 # On an accelerator the chunks are shorter: the C partial sums are C independent
 # products, and more of them keep more of the card busy. Measured on an H200 at
-# N = 1M (benchmarks/gmm.py --chunks): 1.78 ms per iteration in chunks of 32768
+# N = 1M (benchmarks/gmm.py --chunks 32768): 1.78 ms per iteration in chunks of 32768
 # (31 chunks), 0.32 ms in chunks of 8192 (123 chunks).
 _ACCELERATOR_CHUNK = 8192
 # Up to this many features the small-D kernels below are used (planes E-step,
