@@ -158,3 +158,18 @@ def test_render_arguments_are_checked():
         _render.render_frames(task, np.zeros((2, 1, nq)), np.zeros((1, 1, 3)))
     with pytest.raises(ValueError, match="render_workers"):
         sim.rollout(task, jax.random.PRNGKey(0), 1, render=True, render_workers=0)
+
+
+def test_missing_gl_library_is_one_clear_error(monkeypatch):
+    # A machine whose image lacks the EGL library: mujoco.Renderer raises ImportError
+    # (PyOpenGL's message); the run must stop with one ValueError saying what to do.
+    def no_gl(*args, **kwargs):
+        raise ImportError("PyOpenGL found no EGL library to bind to on this platform")
+
+    monkeypatch.setattr(_render.mujoco, "Renderer", no_gl)
+    _render._renderer.cache_clear()
+    try:
+        with pytest.raises(ValueError, match="cannot render camera frames: PyOpenGL found no EGL"):
+            _render._renderer(sim.make_task("box_grasp", image_size=16).spec.xml, 16)
+    finally:
+        _render._renderer.cache_clear()

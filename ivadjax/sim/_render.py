@@ -53,9 +53,10 @@ def _renderer(xml: str, size: int):
         model.vis.global_.offwidth = model.vis.global_.offheight = size
     try:
         renderer = mujoco.Renderer(model, size, size)
-    except mujoco.FatalError as err:
+    except (mujoco.FatalError, ImportError) as err:  # ImportError: no GL library for MUJOCO_GL
         raise ValueError(f"cannot render camera frames: {err}. Set MUJOCO_GL=egl (headless "
-                         "with EGL) or MUJOCO_GL=osmesa before importing mujoco") from None
+                         "with EGL) or MUJOCO_GL=osmesa before importing mujoco, with that "
+                         "library installed") from None
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
     # Release the OpenGL context before interpreter teardown unloads the GL bindings.
