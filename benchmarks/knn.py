@@ -366,12 +366,14 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
 def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, images):
     """Milliseconds of each part of the two-stage score of one image, banks of ``images``.
 
-    Each part is its own compiled function, so each includes one dispatch from the
-    host; the empty compiled call is that floor.
+    Each part is its own compiled function (the library's own stages, so a change to
+    them shows here), and each includes one dispatch from the host; the empty
+    compiled call is that floor.
     """
     from jax import lax
 
-    from ivadjax.knn._score import _two_stage_single, box_filter
+    from ivadjax.knn._score import (_candidate_similarities, _nearest_images, _two_stage_single,
+                                    box_filter)
     from ivadjax.knn._search import tile_top_k
 
     side = int(np.sqrt(p))
@@ -394,8 +396,8 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
         bank = K.Bank(bp, bg, grid=(side, side))
         scorer = K.make_stream_scorer(bank, k=k, top_images=top_images)
         scores = jax.jit(lambda bp, bg, q, g: _two_stage_single(bp, bg, q, g, k=k, top_images=top_images))
-        stage1 = jax.jit(lambda bg, g: lax.top_k(bg @ g, top_images)[1])
-        gathered = jax.jit(lambda bp, bg, q, g: q @ bp[lax.top_k(bg @ g, top_images)[1]].reshape(-1, c).T)
+        stage1 = jax.jit(lambda bg, g: _nearest_images(bg, g, top_images))
+        gathered = jax.jit(lambda bp, bg, q, g: _candidate_similarities(bp, _nearest_images(bg, g, top_images), q))
         blocks = jax.jit(lambda s: tile_top_k(s, k))
         plain = jax.jit(lambda s: lax.top_k(s, k))
         box = jax.jit(lambda m: box_filter(m, 3))

@@ -56,12 +56,23 @@ def _two_stage_single(bank_patches, bank_globals, q, g, *, k: int, top_images: i
     Returns:
         ``[Pq]`` scores ``s_i = 1 - mean_{j in N_k(i)} cos(f_i, f_j)``.
     """
-    gs = jnp.dot(bank_globals, l2_normalize(g), precision=EXACT)  # [N] stage 1: global cosine similarity
-    _, img = lax.top_k(gs, top_images)  # [T]
-    cand = bank_patches[img].reshape(-1, bank_patches.shape[-1])  # [T * P, C] gathered, not the whole bank
-    s = jnp.dot(l2_normalize(q), cand.T, precision=EXACT)  # [Pq, T * P]
+    s = _candidate_similarities(bank_patches, _nearest_images(bank_globals, g, top_images), q)
     sims, _ = tile_top_k(s, k)
     return 1.0 - jnp.mean(sims, axis=-1)
+
+
+def _nearest_images(bank_globals, g, top_images: int):
+    """Stage 1: ``[T]`` indices of the bank images whose unit-norm ``[N, G]`` global
+    descriptors are most cosine-similar to the query's ``g [G]``."""
+    gs = jnp.dot(bank_globals, l2_normalize(g), precision=EXACT)  # [N]
+    return lax.top_k(gs, top_images)[1]
+
+
+def _candidate_similarities(bank_patches, img, q):
+    """Stage 2's ``[Pq, T * P]`` cosine similarities of the query patches ``q [Pq, C]``
+    to the patches of the bank images ``img [T]`` (gathered, not the whole bank)."""
+    cand = bank_patches[img].reshape(-1, bank_patches.shape[-1])  # [T * P, C]
+    return jnp.dot(l2_normalize(q), cand.T, precision=EXACT)
 
 
 def _finish(patch_scores, grid, refine, image_size):
