@@ -19,7 +19,7 @@ and 8192 on an accelerator).
     python benchmarks/gmm.py                                  # N=100k, D=9, K=10
     python benchmarks/gmm.py --n 20000 --repeats 3 --batch 8  # quick, CPU
     python benchmarks/gmm.py --n 100000 1000000 10000000 --variants --json em.json
-    python benchmarks/gmm.py --n 1000000 --chunks 8192 131072 1048576 --batch 0
+    python benchmarks/gmm.py --n 1000000 --chunks 32768 131072 --batch 0  # vs the default
 """
 
 from __future__ import annotations

@@ -82,10 +82,8 @@ def _e_step(gmm, xt, wt, estep):
 @functools.partial(jax.jit, static_argnames=("mesh", "k", "covariance_type", "max_iter",
                                              "init", "fixed", "block", "chunk"))
 def _fit(x, w, key, tol, reg_covar, *, mesh, k, covariance_type, max_iter, init, fixed,
-         block, chunk=None):
+         block, chunk):
     from ivadjax.gmm import _em as G
-
-    chunk = chunk or G._CHUNK  # samples per chunk of each device's block
 
     d = x.shape[1]
     rows = NamedSharding(mesh, P(AXIS, None))
@@ -101,7 +99,7 @@ def _fit(x, w, key, tol, reg_covar, *, mesh, k, covariance_type, max_iter, init,
     estep = "gemm" if not small else "rows" if block == 1 else "planes"
 
     def local(xc, w, resp0, tol, reg_covar):  # this device's block of samples
-        c, length = G._chunking(xc.shape[0], chunk)
+        c, length = G._chunking(xc.shape[0], chunk)  # chunk: samples per chunk of the block
         xt = G._to_planes(xc, c, length)
         wt = G._to_planes(w, c, length)
         feats = G._moment_features(xt) if small else None

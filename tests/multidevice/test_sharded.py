@@ -99,7 +99,7 @@ def test_sharded_em_reduces_statistics_without_gathering_the_samples():
     ws = par.shard_rows(jnp.ones((n,), jnp.float32), MESH)
     txt = PE._fit.lower(xs, ws, jax.random.key(0), jnp.float32(0), jnp.float32(1e-6),
                         mesh=MESH, k=10, covariance_type="full", max_iter=3, init="random",
-                        fixed=True, block=1).compile().as_text()
+                        fixed=True, block=1, chunk=32768).compile().as_text()
     ops = _collectives(txt)
     assert ops["all-reduce"] > 0 and ops["all-gather"] == 0, ops
 
