@@ -33,8 +33,19 @@ def test_skill_detectors_match_single_fits_and_detect():
     keys = jax.random.split(jax.random.key(0), 2)
     single = G.fit_gmr_detector(f[s == 1][:, :1], f[s == 1][:, 1:], modalities={"force": [0]},
                                 num_components=2, key=keys[1])
+    # The mixtures agree to float32 rounding (the batched fit sums in another order)...
+    gb, gs = model.detectors.gmm, single.gmm
+    order = np.argsort(np.asarray(gs.means)[:, 0])
+    border = np.argsort(np.asarray(gb.means)[1, :, 0])
+    for name in ("weights", "means", "covariances"):
+        np.testing.assert_allclose(np.asarray(getattr(gb, name))[1][border],
+                                   np.asarray(getattr(gs, name))[order], rtol=1e-4, atol=1e-5)
+    # ...and the thresholds to a few 1e-3: force is nearly a linear function of pose
+    # here, so the conditional variance (Sigma_yy - Sigma_yx Sigma_xx^-1 Sigma_xy) loses
+    # about two digits to cancellation, and the largest training distance amplifies
+    # that (a 1.4e-3 difference was seen on one CPU, 1e-3 or less on another).
     np.testing.assert_allclose(np.sort(np.asarray(model.detectors.d_max[1]).ravel()),
-                               np.sort(np.asarray(single.d_max).ravel()), rtol=1e-3)
+                               np.sort(np.asarray(single.d_max).ravel()), rtol=5e-3)
     test = make_episodes(1, push=slice(35, 45))
     out = G.skill_gmr_detect(model, test)
     assert out.pred.shape == (6, 60)
