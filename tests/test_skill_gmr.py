@@ -41,9 +41,10 @@ def test_skill_detectors_match_single_fits_and_detect():
         np.testing.assert_allclose(np.asarray(getattr(gb, name))[1][border],
                                    np.asarray(getattr(gs, name))[order], rtol=1e-4, atol=1e-5)
     # ...and the thresholds to a few 1e-3: force is nearly a linear function of pose
-    # here, so the conditional variance (Sigma_yy - Sigma_yx Sigma_xx^-1 Sigma_xy) loses
-    # about two digits to cancellation, and the largest training distance amplifies
-    # that (a 1.4e-3 difference was seen on one CPU, 1e-3 or less on another).
+    # here, so the conditional variance (Sigma_yy - Sigma_yx Sigma_xx^-1 Sigma_xy) is
+    # 64-81x smaller than Sigma_yy and loses about two digits to cancellation, which
+    # the largest training distance carries (1.35e-3 apart on one CPU). Skill a's
+    # frames in place of skill b's give thresholds 5-14 % away.
     np.testing.assert_allclose(np.sort(np.asarray(model.detectors.d_max[1]).ravel()),
                                np.sort(np.asarray(single.d_max).ravel()), rtol=5e-3)
     test = make_episodes(1, push=slice(35, 45))

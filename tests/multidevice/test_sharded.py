@@ -75,9 +75,9 @@ def test_sharded_em_equals_single_device(init, tol):
     eight = par.fit_gmm_sharded(_X, 3, mesh=MESH, **kw)
     assert int(eight.n_iter) == int(one.n_iter)
     # Up to 30 float32 iterations whose sums run in another order: the parameters
-    # (means up to 8, unit covariances) drift apart by a few 1e-4 at most (2.4e-4 seen);
-    # a lost or doubled shard would move them by far more, and the mean log-likelihood
-    # (a float32 sum of 12,000 terms, 2e-6 apart at most seen) by more than 1e-5.
+    # (means up to 8, unit covariances) drift apart by a few 1e-4 at most (2.4e-4 seen),
+    # the mean log-likelihood by 2e-6. Dropping or doubling one block of 1,500 rows
+    # moves the parameters by 0.5-8.8 and the log-likelihood by 5e-3-7e-2.
     assert _max_diff(one, eight) < 1e-3
     np.testing.assert_allclose(float(eight.log_likelihood), float(one.log_likelihood), rtol=1e-5)
 
