@@ -520,6 +520,11 @@ def _check_gpus_per_point(gpus) -> None:
                          f"or a whole number of GPUs, got {gpus!r}")
 
 
+#: JAX's settings of its persistent compilation cache, as ``--compile-cache`` sets them.
+_CACHE_VARIABLES = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+                    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES")
+
+
 @contextlib.contextmanager
 def _ray_cluster(workers: int, address: Optional[str], gpus_per_point: Optional[float]):
     """Connects to (or starts) the Ray cluster for the sweep and yields the GPUs each
@@ -527,11 +532,14 @@ def _ray_cluster(workers: int, address: Optional[str], gpus_per_point: Optional[
     and none where it has not. Stops a cluster it started."""
     ray = _import_ray()
     started = not ray.is_initialized()
+    # the compilation cache (``--compile-cache``) reaches the workers of every node
+    env = {k: os.environ[k] for k in _CACHE_VARIABLES if k in os.environ}
+    kw = {"runtime_env": {"env_vars": env}} if env else {}
     if started:
         if address:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False, **kw)
         else:  # a local cluster of ``workers`` CPUs (and the GPUs Ray finds)
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, **kw)
     try:
         per_node = [float(n.get("Resources", {}).get("GPU", 0.0)) for n in ray.nodes()
                     if n.get("Alive", True)]

@@ -21,6 +21,39 @@ from typing import Optional
 __all__ = ["main"]
 
 
+def _add_compile_cache(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--compile-cache", default=os.environ.get("IVADJAX_COMPILE_CACHE") or None,
+                   metavar="DIR", help="keep compiled XLA programs in DIR and load them in "
+                   "later runs instead of compiling again (JAX's persistent compilation "
+                   "cache; default: $IVADJAX_COMPILE_CACHE, else off)")
+
+
+def _compile_cache(path: Optional[str]) -> None:
+    """Turns on JAX's persistent compilation cache in ``path`` for this process and
+    the processes it starts (sweep workers read the same environment variables).
+
+    Every program is kept, however quickly it compiled. A cached program is the one
+    XLA compiled before, so results do not change; the cache is keyed on the program,
+    the JAX and XLA versions and the device. An entry that cannot be read (one cut
+    short by an interrupted run, say) is compiled again, with JAX's warning.
+    """
+    if not path:
+        return
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--compile-cache must be a folder, got the file {path!r}")
+    os.makedirs(path, exist_ok=True)
+    settings = {"jax_compilation_cache_dir": os.path.abspath(path),
+                "jax_persistent_cache_min_compile_time_secs": 0.0,
+                "jax_persistent_cache_min_entry_size_bytes": 0}
+    for name, value in settings.items():
+        os.environ[name.upper()] = str(value)
+    if "jax" in sys.modules:  # already imported: its configuration read the old environment
+        import jax
+
+        for name, value in settings.items():
+            jax.config.update(name, value)
+
+
 def _add_gin(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gin", action="append", default=[], metavar="FILE",
                    help="gin config file (repeatable), parsed after the shipped default")
@@ -365,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_devices(d)
     _add_processes(d)
     _add_gin(d)
+    _add_compile_cache(d)
     d.set_defaults(func=_cmd_demo)
 
     t = sub.add_parser("train", help="run an experiment config into a run folder")
@@ -378,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_devices(t)
     _add_processes(t)
     _add_gin(t)
+    _add_compile_cache(t)
     t.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("eval", help="re-score a saved run on new episodes (ivadjax eval RUN), "
@@ -401,6 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--refine", type=int, default=3)
     e.add_argument("--mode", default="two_stage", choices=["two_stage", "patchcore"])
     e.add_argument("--coreset-ratio", type=float, default=None)
+    _add_compile_cache(e)
     e.set_defaults(func=_cmd_eval)
 
     w = sub.add_parser("sweep", help="run a config over a grid of gin bindings: a results "
@@ -428,6 +464,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --backend ray: the GPUs each point asks Ray for (0.5 shares "
                    "a GPU between two points; default 1 where the cluster has GPUs, else 0)")
     _add_gin(w)
+    _add_compile_cache(w)
     w.set_defaults(func=_cmd_sweep)
 
     c = sub.add_parser("calibrate", help="conformal thresholds of a run's GMR expert from "
@@ -445,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default as many; 0 skips)")
     c.add_argument("--seed", type=int, default=1, help="seed of the fresh episodes (default 1)")
     c.add_argument("--overwrite", action="store_true", help="replace RUN/calibrated/")
+    _add_compile_cache(c)
     c.set_defaults(func=_cmd_calibrate)
 
     x = sub.add_parser("export", help="a run's fused detector (or its GMR expert) for a robot: "
@@ -458,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--coreset-ratio", type=float, default=None, metavar="R",
                    help="keep this fraction of the visual memory bank's images")
     x.add_argument("--overwrite", action="store_true", help="replace an existing export")
+    _add_compile_cache(x)
     x.set_defaults(func=_cmd_export)
 
     i = sub.add_parser("inspect", help="list the topics of an MCAP file or rosbag2 folder "
@@ -475,6 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        _compile_cache(getattr(args, "compile_cache", None))
         return args.func(args)
     except (ValueError, FileNotFoundError, NotADirectoryError) as err:
         print(f"ivadjax: error: {err}", file=sys.stderr)

@@ -98,6 +98,8 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["train", "missing.gin"], "does not exist"),
     (["eval", "no_such_run"], "is not a run folder"),
     (["bench", "nope"], "unknown benchmark"),
+    (["demo", "--compile-cache", "README.md"],
+     "--compile-cache must be a folder, got the file 'README.md'"),
     (["demo", "--devices", "0"], "--devices must be >= 1, got 0"),
     (["train", "experiments/moe/quick.gin", "--devices", "2"],
      "devices is 2, but only 1 cpu device(s) are available"),
@@ -126,6 +128,33 @@ def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
                            os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+_CACHED = """
+import sys
+from ivadjax.cli import _compile_cache
+_compile_cache(sys.argv[1])
+import jax, jax.numpy as jnp
+from ivadjax.pipeline._experiment import _Clock
+x = jnp.arange(5.0)
+clock = _Clock()
+y = jax.jit(lambda v: jnp.cumsum(jnp.sin(v) * 7.0))(x).block_until_ready()
+clock.lap("f", lambda _: None)
+print(clock.compilations["f"], clock.cache_loads["f"], float(y[-1]))
+"""
+
+
+def test_compile_cache_lets_a_second_process_load_instead_of_compiling(tmp_path):
+    cache = tmp_path / "xla"
+    runs = [subprocess.run([sys.executable, "-c", _CACHED, str(cache)], capture_output=True,
+                           text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+            for _ in range(2)]
+    assert [r.returncode for r in runs] == [0, 0], runs[0].stderr[-2000:]
+    (c1, l1, y1), (c2, l2, y2) = (r.stdout.split() for r in runs)
+    assert (int(c1), int(l1)) == (1, 0)
+    assert (int(c2), int(l2)) == (0, 1)  # the second process loaded it, compiling nothing
+    assert y1 == y2
+    assert any(f.name.endswith("-cache") for f in cache.iterdir())
 
 
 def test_process_zero_stops_before_the_check_in_when_its_out_holds_a_run(tmp_path):

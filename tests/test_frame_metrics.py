@@ -100,6 +100,17 @@ def test_majority_filter_matches_loop(window, causal):
                                   _majority_reference(p, window, causal))
 
 
+def test_majority_filter_compiles_once_for_every_window():
+    from ivadjax.eval._frame_metrics import _majority
+
+    p = np.random.default_rng(0).random((3, 37)) < 0.5  # a shape no other test uses
+    before = _majority._cache_size()
+    for w in (1, 2, 3, 5, 8, 16, 40):  # longer than the episode too
+        np.testing.assert_array_equal(majority_filter(p, w, causal=True),
+                                      _majority_reference(p, w, True))
+    assert _majority._cache_size() - before == 1
+
+
 def test_majority_filter_removes_blips_and_causal_uses_no_future():
     p = np.zeros(30, bool); p[5] = True; p[10:25] = True
     f = np.asarray(majority_filter(p, 8))

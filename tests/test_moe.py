@@ -46,6 +46,32 @@ def test_stage_output_eqs_9_and_10():
     np.testing.assert_array_equal(t, [[0, 1, 2]])
 
 
+def test_batched_pads_the_last_slice_and_drops_the_padding():
+    from ivadjax.moe._frames import batched
+
+    x = np.arange(23 * 2, dtype=np.float32).reshape(23, 2)
+    s = np.arange(23)
+    seen = []
+
+    def fn(a, b):
+        seen.append(a.shape[0])
+        return a.sum(axis=1) * b, a[:, ::-1]
+
+    total, flipped = batched(fn, (x, s), 8)
+    assert seen == [8, 8, 8]  # one shape: the last 7 rows were padded to 8
+    np.testing.assert_array_equal(total, x.sum(axis=1) * s)
+    np.testing.assert_array_equal(flipped, x[:, ::-1])
+    seen.clear()
+    np.testing.assert_array_equal(batched(lambda a, b: fn(a, b)[0], (x[:5], s[:5]), 8),
+                                  x[:5].sum(axis=1) * s[:5])
+    assert seen == [8]  # shorter than a batch: the next power of two
+    seen.clear()
+    batched(lambda a, b: fn(a, b)[0], (x[:3], s[:3]), 8)
+    assert seen == [4]
+    with pytest.raises(ValueError, match="same number of rows"):
+        batched(fn, (x, s[:4]), 8)
+
+
 def test_hold_frames_is_causal():
     vals = np.array([[10.0, 20.0, 30.0]])
     held = moe.hold_frames(vals, np.array([2, 5, 8]), 10)

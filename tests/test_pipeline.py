@@ -5,6 +5,7 @@ import json
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -209,6 +210,27 @@ def test_experiment_writes_a_complete_run(tiny_run):
     gen = saved["generalisation"]
     assert gen["gate_without_kind"]["window"] == gen["selection"]["window"]
     assert set(saved["profile_seconds"]) >= {"simulation", "gate training", "evaluation"}
+    for k in ("profile_compile_seconds", "profile_compilations", "profile_cache_loads"):
+        assert set(saved[k]) == set(saved["profile_seconds"]), k
+    assert all(0 <= saved["profile_compile_seconds"][k] <= v
+               for k, v in saved["profile_seconds"].items())
+
+
+def test_clock_counts_the_programs_compiled_in_each_stage():
+    from ivadjax.pipeline._experiment import _Clock
+
+    x = jnp.ones(7)
+    f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)  # a new function: always compiled
+    clock, lines = _Clock(), []
+    f(x).block_until_ready()
+    clock.lap("first", lines.append)
+    f(x).block_until_ready()  # cached: nothing compiled
+    clock.lap("second", lines.append)
+    assert clock.compilations == {"first": 1, "second": 0}
+    assert clock.cache_loads == {"first": 0, "second": 0}
+    assert 0 < clock.compile_seconds["first"] <= clock.seconds["first"]
+    assert clock.compile_seconds["second"] == 0.0
+    assert "1 programs" in lines[0] and "second" in clock.summary()
 
 
 def test_run_folder_is_not_overwritten(tiny_run):

@@ -259,6 +259,25 @@ def test_process_sweep_pinned_to_a_device(config, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_second_sweep_loads_what_the_first_compiled(config, tmp_path):
+    """Two sweeps, each its own worker process, sharing ``--compile-cache``."""
+    cache, points = tmp_path / "xla", []
+    for name in ("first", "second"):
+        out = tmp_path / name
+        r = _cli(["sweep", config, "--grid", "train_gate.hidden=[8]", "--out", str(out),
+                  "--workers", "1", "--compile-cache", str(cache)], cwd=str(tmp_path))
+        assert r.returncode == 0, r.stderr[-2000:]
+        with open(out / "results.csv") as f:
+            (row,) = csv.DictReader(f)
+        points.append(json.loads((out / row["point"] / "metrics.json").read_text()))
+    loads = [sum(m["profile_cache_loads"].values()) for m in points]
+    compiled = [sum(m["profile_compilations"].values()) for m in points]
+    # the second compiles nothing: it loads every program the first compiled
+    assert compiled[0] > 0 and compiled[1] == 0 and loads[1] >= compiled[0], (loads, compiled)
+    assert points[0]["gate"] == points[1]["gate"]  # loaded programs compute the same
+
+
+@pytest.mark.slow
 def test_process_sweep_on_a_local_ray_cluster(config, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "ray"

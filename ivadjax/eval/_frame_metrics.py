@@ -110,8 +110,9 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
     }
 
 
-@functools.partial(jax.jit, static_argnames=("window", "causal"))
-def _majority(pred: jax.Array, window: int, causal: bool) -> jax.Array:
+@functools.partial(jax.jit, static_argnames=("causal",))
+def _majority(pred: jax.Array, window: jax.Array, causal: bool) -> jax.Array:
+    # ``window`` is traced, so every window of one shape runs one compiled program
     t = pred.shape[1]
     c = jnp.concatenate([jnp.zeros((pred.shape[0], 1), jnp.int32),
                          jnp.cumsum(pred.astype(jnp.int32), axis=1)], axis=1)  # [B, T+1]
@@ -146,5 +147,5 @@ def majority_filter(pred, window: int = 8, *, causal: bool = False) -> jax.Array
     p = jnp.asarray(pred)
     if p.ndim not in (1, 2):
         raise ValueError(f"pred must have shape [B, T] or [T], got {tuple(p.shape)}")
-    out = _majority(p.reshape((-1, p.shape[-1])).astype(bool), window, bool(causal))
+    out = _majority(p.reshape((-1, p.shape[-1])).astype(bool), np.int32(window), bool(causal))
     return out.reshape(p.shape)

@@ -69,11 +69,43 @@ def abstain_before_first_frame(out, frame_index, num_steps: int):
                      pred=jnp.asarray(out.pred) & ok, conf=jnp.where(ok, out.conf, 0.0))
 
 
+def _padded_rows(m: int, n: int, batch: int) -> int:
+    """Rows a slice of ``m`` rows (of ``n`` in all) is padded to: ``batch`` when the
+    input fills at least one batch, else the next power of two."""
+    return batch if n >= batch else min(batch, 1 << max(m - 1, 0).bit_length())
+
+
 def batched(fn: Callable, x, batch: int, desc: str = None) -> np.ndarray:
     """``fn`` over ``x`` in slices of ``batch`` rows, concatenated on the host (a tqdm
-    progress bar over the rows when ``desc`` names it)."""
-    starts = range(0, len(x), batch)
+    progress bar over the rows when ``desc`` names it).
+
+    ``x`` is an array or a tuple of arrays with the same number of rows (``fn`` then
+    takes one slice of each). The last slice is padded, by repeating its last row, to
+    ``batch`` rows (to the next power of two when all of ``x`` is shorter than one
+    batch) and the padding's outputs are dropped, so a compiled ``fn`` sees one shape
+    for every input of at least ``batch`` rows instead of one per remainder. ``fn``
+    must treat its rows independently. When ``fn`` returns a tuple of arrays, each is
+    concatenated and a tuple returned.
+    """
+    xs = x if isinstance(x, tuple) else (x,)
+    n = len(xs[0])
+    if any(len(a) != n for a in xs):
+        raise ValueError(f"batched: the arrays of x must have the same number of rows, got "
+                         f"{[len(a) for a in xs]}")
+    starts = range(0, n, batch)
     if desc is not None:
         from tqdm.auto import tqdm
         starts = tqdm(starts, desc=desc, unit="batch", leave=False)
-    return np.concatenate([np.asarray(fn(x[i:i + batch])) for i in starts])
+    outs = []
+    for i in starts:
+        part = [np.asarray(a[i:i + batch]) for a in xs]
+        m = len(part[0])
+        rows = _padded_rows(m, n, batch)
+        if rows > m:
+            part = [np.concatenate([p, np.repeat(p[-1:], rows - m, axis=0)]) for p in part]
+        res = fn(*part)
+        outs.append(tuple(np.asarray(r)[:m] for r in res) if isinstance(res, tuple)
+                    else np.asarray(res)[:m])
+    if outs and isinstance(outs[0], tuple):
+        return tuple(np.concatenate(c) for c in zip(*outs))
+    return np.concatenate(outs)

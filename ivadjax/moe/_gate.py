@@ -33,6 +33,7 @@ the last ``receptive_field`` frames (state ``GateStream``), with the same output
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple, Sequence
 
 import flax.struct
@@ -252,6 +253,8 @@ def _decay_mask(params):
             "log_scale": False, "log_alpha": False}
 
 
+# compiled as one program: eagerly, each initialiser's random draw compiles alone
+@functools.partial(jax.jit, static_argnames=("net", "e", "g", "a", "num_skills", "dtype"))
 def _init_params(key, net, e, g, a, num_skills, init_alpha, dtype=jnp.float32):
     f_in = 3 * e + 1 + num_skills
     return {"net": net.init(key, jnp.zeros((1, 4, f_in), dtype)),

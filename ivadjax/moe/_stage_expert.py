@@ -189,6 +189,8 @@ def stage_expert_detect(expert: StageExpert, episodes: Episodes) -> ExpertOutput
                          f"{type(expert).__name__}")
     x, skill, phase, _, (b, tf) = _stage_inputs(episodes, expert.image_size,
                                                 expert.model.num_skills, "episodes")
+    # not padded (unlike batched): XLA:CPU's convolution rounds differently at another
+    # batch size, and the stage probabilities feed every later choice of the run
     probs = np.concatenate([np.asarray(_stage_probs(expert.model, x[i:i + 512], skill[i:i + 512]))
                             for i in range(0, len(x), 512)]).reshape(b, tf, 3)
     out = stage_output(probs, expected_stages(phase))

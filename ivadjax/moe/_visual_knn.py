@@ -92,13 +92,8 @@ def fit_visual_knn(bank_episodes: Episodes, calib_episodes: Episodes, backbone, 
     batch_size = check_positive_int("batch_size", batch_size)
 
     images = bframes.reshape((-1,) + bframes.shape[2:])
-    from tqdm.auto import tqdm
-
-    feats = [backbone.extract(images[i:i + batch_size])
-             for i in tqdm(range(0, len(images), batch_size), desc="visual k-NN: bank features",
-                           unit="batch", leave=False)]
-    patches = np.concatenate([np.asarray(p) for p, _ in feats])
-    glob = np.concatenate([np.asarray(g) for _, g in feats])
+    patches, glob = batched(lambda x: tuple(backbone.extract(x)), images, batch_size,
+                            desc="visual k-NN: bank features")
     bank = knn.build_bank(patches, glob)
     cal = _image_scores(bank, backbone, cframes.reshape((-1,) + cframes.shape[2:]), k=k,
                         top_images=top_images, refine=refine, batch=batch_size,

@@ -34,18 +34,65 @@ DEFAULT_SIZES = {"demos": 24, "calibration": 12, "stage_train": 1000, "gate_trai
                  "validation": 200, "test": 400}
 
 
+#: jax.monitoring events that time compilation: tracing to a jaxpr, lowering it to
+#: MLIR, and XLA's compilation of the program, which also times a program loaded from
+#: the persistent compilation cache (``--compile-cache``; such a load also records the
+#: retrieval event).
+_TRACE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                 "/jax/core/compile/jaxpr_to_mlir_module_duration")
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+_LOAD_EVENT = "/jax/compilation_cache/cache_retrieval_time_sec"
+_compiling = {"seconds": 0.0, "programs": 0, "loaded": 0}  # since the listener was registered
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if event == _COMPILE_EVENT:
+        _compiling["programs"] += 1
+        _compiling["seconds"] += duration
+    elif event in _TRACE_EVENTS:
+        _compiling["seconds"] += duration
+    elif event == _LOAD_EVENT:
+        _compiling["loaded"] += 1
+
+
 class _Clock:
-    """Seconds per stage, printed at the end of a run."""
+    """Seconds per stage; of those, the seconds spent tracing and compiling programs
+    (or loading them from the compilation cache), the number of programs XLA compiled
+    and the number loaded from the cache instead. Printed at the end of a run."""
+
+    _listening = False
 
     def __init__(self):
+        if not _Clock._listening:  # one process-wide listener, registered once
+            jax.monitoring.register_event_duration_secs_listener(_on_duration)
+            _Clock._listening = True
         self.seconds: dict = {}
+        self.compile_seconds: dict = {}
+        self.compilations: dict = {}
+        self.cache_loads: dict = {}
         self._t = time.perf_counter()
+        self._c = dict(_compiling)
 
     def lap(self, stage: str, log) -> None:
-        now = time.perf_counter()
-        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - self._t
-        self._t = now
-        log(f"{stage}: {self.seconds[stage]:.1f} s")
+        now, c = time.perf_counter(), dict(_compiling)
+        d = {k: c[k] - self._c[k] for k in c}
+        add = lambda table, v: table.__setitem__(stage, table.get(stage, 0) + v)  # noqa: E731
+        add(self.seconds, now - self._t)
+        add(self.compile_seconds, d["seconds"])
+        add(self.compilations, d["programs"] - d["loaded"])
+        add(self.cache_loads, d["loaded"])
+        self._t, self._c = now, c
+        log(f"{stage}: {self.seconds[stage]:.1f} s ({self._compiling(stage)})")
+
+    def _compiling(self, stage: str) -> str:
+        loads = self.cache_loads[stage]
+        return (f"compiling {self.compile_seconds[stage]:.1f} s, {self.compilations[stage]} "
+                f"programs" + (f", {loads} loaded from the cache" if loads else ""))
+
+    def summary(self) -> str:
+        """One line: seconds per stage, with the compiling share of each."""
+        return "seconds per stage: " + ", ".join(
+            f"{k} {v:.1f} ({self._compiling(k)})" for k, v in self.seconds.items())
 
 
 def _grid(candidates: Mapping[str, Sequence]) -> list:
@@ -511,11 +558,14 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
         metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
     metrics["profile_seconds"] = dict(clock.seconds)
+    metrics["profile_compile_seconds"] = dict(clock.compile_seconds)
+    metrics["profile_compilations"] = dict(clock.compilations)
+    metrics["profile_cache_loads"] = dict(clock.cache_loads)
     metrics["devices"] = 1 if ctx.mesh is None else int(ctx.mesh.devices.size)
     table = _runs.write_results(tmp, task, metrics, fused["preds"])
     _runs.finish_run_dir(tmp, out_dir)
     log(table)
-    log("seconds per stage: " + ", ".join(f"{k} {v:.1f}" for k, v in clock.seconds.items()))
+    log(clock.summary())
     return metrics
 
 
