@@ -135,9 +135,9 @@ import sys
 from ivadjax.cli import _compile_cache
 _compile_cache(sys.argv[1])
 import jax, jax.numpy as jnp
-from ivadjax.pipeline._experiment import _Clock
+from ivadjax._profile import Clock
 x = jnp.arange(5.0)
-clock = _Clock()
+clock = Clock()
 y = jax.jit(lambda v: jnp.cumsum(jnp.sin(v) * 7.0))(x).block_until_ready()
 clock.lap("f", lambda _: None)
 print(clock.compilations["f"], clock.cache_loads["f"], float(y[-1]))

@@ -20,7 +20,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1] / "ivadjax"
 LAYERS = {
     "__init__": -1,  # the top-level package: its version only, it imports nothing
     "_types": 0,
-    "_checks": 1, "_confidence": 1, "_mesh": 1, "_trainer": 1.5,
+    "_checks": 1, "_confidence": 1, "_mesh": 1, "_profile": 1, "_trainer": 1.5,
     "deploy": 1,  # numpy only: it must run where jax is not installed
     "gmm": 2, "knn": 2, "models": 2, "sim": 2, "io": 2,
     "calib": 3, "parallel": 3,

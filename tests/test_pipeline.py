@@ -209,28 +209,34 @@ def test_experiment_writes_a_complete_run(tiny_run):
         assert chosen["criterion"] >= best - 0.01, m
     gen = saved["generalisation"]
     assert gen["gate_without_kind"]["window"] == gen["selection"]["window"]
-    assert set(saved["profile_seconds"]) >= {"simulation", "gate training", "evaluation"}
-    for k in ("profile_compile_seconds", "profile_compilations", "profile_cache_loads"):
+    # each expert's fit and scoring apart (the tiny run's one expert: GMR)
+    assert list(saved["profile_seconds"])[:3] == ["simulation", "fit gmr", "score gmr"]
+    assert set(saved["profile_seconds"]) >= {"gate training", "evaluation", "writing"}
+    for k in ("profile_compile_seconds", "profile_compilations", "profile_cache_loads",
+              "profile_render_seconds"):
         assert set(saved[k]) == set(saved["profile_seconds"]), k
     assert all(0 <= saved["profile_compile_seconds"][k] <= v
                for k, v in saved["profile_seconds"].items())
 
 
 def test_clock_counts_the_programs_compiled_in_each_stage():
-    from ivadjax.pipeline._experiment import _Clock
+    from ivadjax._profile import RENDER_EVENT, Clock
 
     x = jnp.ones(7)
     f = jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)  # a new function: always compiled
-    clock, lines = _Clock(), []
+    clock, lines = Clock(), []
     f(x).block_until_ready()
     clock.lap("first", lines.append)
     f(x).block_until_ready()  # cached: nothing compiled
+    jax.monitoring.record_event_duration_secs(RENDER_EVENT, 0.25)  # as rollout does
     clock.lap("second", lines.append)
     assert clock.compilations == {"first": 1, "second": 0}
     assert clock.cache_loads == {"first": 0, "second": 0}
     assert 0 < clock.compile_seconds["first"] <= clock.seconds["first"]
     assert clock.compile_seconds["second"] == 0.0
-    assert "1 programs" in lines[0] and "second" in clock.summary()
+    assert clock.render_seconds == {"first": 0.0, "second": 0.25}
+    assert "1 programs" in lines[0] and "rendering 0.2 s" in lines[1]
+    assert clock.metrics()["profile_render_seconds"] == clock.render_seconds
 
 
 def test_run_folder_is_not_overwritten(tiny_run):

@@ -10,7 +10,6 @@ method's channel.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import jax

@@ -147,6 +147,21 @@ def test_parallel_rendering_equals_serial(monkeypatch):
     assert rgb1.std() > 0
 
 
+def test_rollout_reports_its_rendering_time_to_a_run_profile():
+    from ivadjax._profile import Clock
+
+    task = sim.make_task("box_grasp", image_size=16)
+    clock = Clock()
+    eps = sim.rollout(task, jax.random.PRNGKey(0), 1, backend="native", render=True,
+                      render_workers=1)
+    clock.lap("simulation", lambda _: None)
+    assert eps.frames.shape[-3:] == (16, 16, 3)
+    assert 0 < clock.render_seconds["simulation"] < clock.seconds["simulation"]
+    sim.rollout(task, jax.random.PRNGKey(0), 1, backend="native")  # no frames
+    clock.lap("physics", lambda _: None)
+    assert clock.render_seconds["physics"] == 0.0
+
+
 def test_render_arguments_are_checked():
     task = sim.make_task("box_grasp", image_size=16)
     nq = load_model(task.spec.xml).nq

@@ -12,13 +12,13 @@ from __future__ import annotations
 import itertools
 import math
 import os
-import time
 from typing import Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax
 import numpy as np
 
 from ivadjax._checks import check_int
+from ivadjax._profile import Clock as _Clock
 from ivadjax.pipeline import _evaluate as E
 from ivadjax.pipeline import _report as R
 from ivadjax.pipeline import _runs
@@ -32,67 +32,6 @@ __all__ = ["run_experiment", "prepare_experiment", "Prepared", "DEFAULT_SIZES",
 
 DEFAULT_SIZES = {"demos": 24, "calibration": 12, "stage_train": 1000, "gate_train": 2000,
                  "validation": 200, "test": 400}
-
-
-#: jax.monitoring events that time compilation: tracing to a jaxpr, lowering it to
-#: MLIR, and XLA's compilation of the program, which also times a program loaded from
-#: the persistent compilation cache (``--compile-cache``; such a load also records the
-#: retrieval event).
-_TRACE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
-                 "/jax/core/compile/jaxpr_to_mlir_module_duration")
-_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
-_LOAD_EVENT = "/jax/compilation_cache/cache_retrieval_time_sec"
-_compiling = {"seconds": 0.0, "programs": 0, "loaded": 0}  # since the listener was registered
-
-
-def _on_duration(event: str, duration: float, **_) -> None:
-    if event == _COMPILE_EVENT:
-        _compiling["programs"] += 1
-        _compiling["seconds"] += duration
-    elif event in _TRACE_EVENTS:
-        _compiling["seconds"] += duration
-    elif event == _LOAD_EVENT:
-        _compiling["loaded"] += 1
-
-
-class _Clock:
-    """Seconds per stage; of those, the seconds spent tracing and compiling programs
-    (or loading them from the compilation cache), the number of programs XLA compiled
-    and the number loaded from the cache instead. Printed at the end of a run."""
-
-    _listening = False
-
-    def __init__(self):
-        if not _Clock._listening:  # one process-wide listener, registered once
-            jax.monitoring.register_event_duration_secs_listener(_on_duration)
-            _Clock._listening = True
-        self.seconds: dict = {}
-        self.compile_seconds: dict = {}
-        self.compilations: dict = {}
-        self.cache_loads: dict = {}
-        self._t = time.perf_counter()
-        self._c = dict(_compiling)
-
-    def lap(self, stage: str, log) -> None:
-        now, c = time.perf_counter(), dict(_compiling)
-        d = {k: c[k] - self._c[k] for k in c}
-        add = lambda table, v: table.__setitem__(stage, table.get(stage, 0) + v)  # noqa: E731
-        add(self.seconds, now - self._t)
-        add(self.compile_seconds, d["seconds"])
-        add(self.compilations, d["programs"] - d["loaded"])
-        add(self.cache_loads, d["loaded"])
-        self._t, self._c = now, c
-        log(f"{stage}: {self.seconds[stage]:.1f} s ({self._compiling(stage)})")
-
-    def _compiling(self, stage: str) -> str:
-        loads = self.cache_loads[stage]
-        return (f"compiling {self.compile_seconds[stage]:.1f} s, {self.compilations[stage]} "
-                f"programs" + (f", {loads} loaded from the cache" if loads else ""))
-
-    def summary(self) -> str:
-        """One line: seconds per stage, with the compiling share of each."""
-        return "seconds per stage: " + ", ".join(
-            f"{k} {v:.1f} ({self._compiling(k)})" for k, v in self.seconds.items())
 
 
 def _grid(candidates: Mapping[str, Sequence]) -> list:
@@ -339,11 +278,17 @@ def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights
                                  input_size=backbone_input_size)
     ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb,
                   mesh=mesh)
+    if bb is not None:
+        clock.lap("backbone", tag)
+    # each expert's fit and its scoring (the backbone's features included) timed apart
     fitted = fit_experts(splits, plan.experts, key=split_key(key, "experts"), context=ctx,
-                         params=expert_params, fit_fns=fit_fns)
-    clock.lap("expert fits", tag)
-    scores = {s: score_experts(fitted, splits[s], ctx) for s in ("gate_train", "validation", "test")}
-    clock.lap("expert scoring", tag)
+                         params=expert_params, fit_fns=fit_fns,
+                         done=lambda name: clock.lap(f"fit {name}", tag))
+    scores = {s: {} for s in ("gate_train", "validation", "test")}
+    for name, model in fitted.items():
+        for s, out in scores.items():
+            out.update(score_experts({name: model}, splits[s], ctx))
+        clock.lap(f"score {name}", tag)
     described = None if bb is None else {"name": backbone, "weights": backbone_weights,
                                          "input_size": backbone_input_size}
     return Prepared(task=plan.task, seed=plan.seed, key=key, sizes=plan.sizes,
@@ -557,10 +502,7 @@ def _finish(prep: Prepared, tmp: str, out_dir: str, *, gate_params, gate_candida
                                     method_outputs(fused, window=windows["gate"]), mcap_episodes)
         metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
     clock.lap("writing", tag)
-    metrics["profile_seconds"] = dict(clock.seconds)
-    metrics["profile_compile_seconds"] = dict(clock.compile_seconds)
-    metrics["profile_compilations"] = dict(clock.compilations)
-    metrics["profile_cache_loads"] = dict(clock.cache_loads)
+    metrics.update(clock.metrics())
     metrics["devices"] = 1 if ctx.mesh is None else int(ctx.mesh.devices.size)
     table = _runs.write_results(tmp, task, metrics, fused["preds"])
     _runs.finish_run_dir(tmp, out_dir)

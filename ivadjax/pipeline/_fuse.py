@@ -28,7 +28,8 @@ __all__ = ["fit_experts", "score_experts", "gate_inputs", "fit_fusion", "fuse",
 
 def fit_experts(splits: Mapping, names: Sequence[str], *, key, context: Context,
                 params: Optional[Mapping[str, Mapping]] = None,
-                fit_fns: Optional[Mapping[str, Callable]] = None) -> dict:
+                fit_fns: Optional[Mapping[str, Callable]] = None,
+                done: Optional[Callable[[str], None]] = None) -> dict:
     """Fits the experts ``names`` (registry order) on ``splits``.
 
     Args:
@@ -39,6 +40,8 @@ def fit_experts(splits: Mapping, names: Sequence[str], *, key, context: Context,
         params: per expert, keyword arguments of its ``fit``.
         fit_fns: per expert, a replacement of its ``fit`` (the command line passes
             the gin-configured ones).
+        done: called with each expert's name once it is fitted (a run times its
+            stages with it).
 
     Returns:
         ``{name: model}`` in registry order.
@@ -55,6 +58,8 @@ def fit_experts(splits: Mapping, names: Sequence[str], *, key, context: Context,
         fit = fit_fns.get(name, spec.fit)
         out[name] = fit(splits, key=jax.random.fold_in(key, i), context=context,
                         **dict(params.get(name, {})))
+        if done is not None:
+            done(name)
     return out
 
 

@@ -19,6 +19,7 @@ Pipeline (each step a pure function of arrays, vmapped over jobs at the edge):
 from __future__ import annotations
 
 import functools
+import time
 from typing import Optional, Sequence
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ivadjax._checks import check_choice, check_key, check_positive_int
+from ivadjax._profile import RENDER_EVENT
 from ivadjax._types import Episodes
 from ivadjax.sim import _labels, _timing
 from ivadjax.sim._dmp import fit_dmp
@@ -388,8 +390,10 @@ def rollout(
 
         qpos = np.concatenate(qpos_frames, axis=0)
         mocap = np.concatenate(mocap_frames, axis=0)
+        t0 = time.perf_counter()
         rgb, seg = _render.render_frames(task, qpos, mocap, segmentation=segmentation,
                                          workers=render_workers)
+        jax.monitoring.record_event_duration_secs(RENDER_EVENT, time.perf_counter() - t0)
         images = dict(frames=rgb)
         if segmentation:
             images.update(segmentation=seg)
