@@ -520,11 +520,6 @@ def _check_gpus_per_point(gpus) -> None:
                          f"or a whole number of GPUs, got {gpus!r}")
 
 
-#: JAX's settings of its persistent compilation cache, as ``--compile-cache`` sets them.
-_CACHE_VARIABLES = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
-                    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES")
-
-
 @contextlib.contextmanager
 def _ray_cluster(workers: int, address: Optional[str], gpus_per_point: Optional[float]):
     """Connects to (or starts) the Ray cluster for the sweep and yields the GPUs each
@@ -532,8 +527,10 @@ def _ray_cluster(workers: int, address: Optional[str], gpus_per_point: Optional[
     and none where it has not. Stops a cluster it started."""
     ray = _import_ray()
     started = not ray.is_initialized()
-    # the compilation cache (``--compile-cache``) reaches the workers of every node
-    env = {k: os.environ[k] for k in _CACHE_VARIABLES if k in os.environ}
+    # JAX's compilation-cache settings (``--compile-cache`` sets them in the environment)
+    # reach the workers of every node
+    env = {k: v for k, v in os.environ.items()
+           if k == "JAX_COMPILATION_CACHE_DIR" or k.startswith("JAX_PERSISTENT_CACHE_")}
     kw = {"runtime_env": {"env_vars": env}} if env else {}
     if started:
         if address:

@@ -68,6 +68,10 @@ def test_batched_pads_the_last_slice_and_drops_the_padding():
     seen.clear()
     batched(lambda a, b: fn(a, b)[0], (x[:3], s[:3]), 8)
     assert seen == [4]
+    seen.clear()
+    total, _ = batched(fn, (x, s), 8, pad=False)  # the last slice as it is
+    assert seen == [8, 8, 7]
+    np.testing.assert_array_equal(total, x.sum(axis=1) * s)
     with pytest.raises(ValueError, match="same number of rows"):
         batched(fn, (x, s[:4]), 8)
 

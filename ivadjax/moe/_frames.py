@@ -75,7 +75,7 @@ def _padded_rows(m: int, n: int, batch: int) -> int:
     return batch if n >= batch else min(batch, 1 << max(m - 1, 0).bit_length())
 
 
-def batched(fn: Callable, x, batch: int, desc: str = None) -> np.ndarray:
+def batched(fn: Callable, x, batch: int, desc: str = None, pad: bool = True) -> np.ndarray:
     """``fn`` over ``x`` in slices of ``batch`` rows, concatenated on the host (a tqdm
     progress bar over the rows when ``desc`` names it).
 
@@ -84,8 +84,9 @@ def batched(fn: Callable, x, batch: int, desc: str = None) -> np.ndarray:
     ``batch`` rows (to the next power of two when all of ``x`` is shorter than one
     batch) and the padding's outputs are dropped, so a compiled ``fn`` sees one shape
     for every input of at least ``batch`` rows instead of one per remainder. ``fn``
-    must treat its rows independently. When ``fn`` returns a tuple of arrays, each is
-    concatenated and a tuple returned.
+    must treat its rows independently. ``pad=False`` passes the last slice as it is
+    (one more shape for ``fn``, but every row computed at the batch it always was).
+    When ``fn`` returns a tuple of arrays, each is concatenated and a tuple returned.
     """
     xs = x if isinstance(x, tuple) else (x,)
     n = len(xs[0])
@@ -100,7 +101,7 @@ def batched(fn: Callable, x, batch: int, desc: str = None) -> np.ndarray:
     for i in starts:
         part = [np.asarray(a[i:i + batch]) for a in xs]
         m = len(part[0])
-        rows = _padded_rows(m, n, batch)
+        rows = _padded_rows(m, n, batch) if pad else m
         if rows > m:
             part = [np.concatenate([p, np.repeat(p[-1:], rows - m, axis=0)]) for p in part]
         res = fn(*part)

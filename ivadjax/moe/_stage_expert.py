@@ -189,10 +189,10 @@ def stage_expert_detect(expert: StageExpert, episodes: Episodes) -> ExpertOutput
                          f"{type(expert).__name__}")
     x, skill, phase, _, (b, tf) = _stage_inputs(episodes, expert.image_size,
                                                 expert.model.num_skills, "episodes")
-    # not padded (unlike batched): XLA:CPU's convolution rounds differently at another
-    # batch size, and the stage probabilities feed every later choice of the run
-    probs = np.concatenate([np.asarray(_stage_probs(expert.model, x[i:i + 512], skill[i:i + 512]))
-                            for i in range(0, len(x), 512)]).reshape(b, tf, 3)
+    # not padded: XLA:CPU's convolution rounds differently at another batch size, and
+    # the stage probabilities feed every later choice of the run
+    probs = batched(lambda xb, sb: _stage_probs(expert.model, xb, sb), (x, skill), 512,
+                    pad=False).reshape(b, tf, 3)
     out = stage_output(probs, expected_stages(phase))
     fidx = np.asarray(episodes.frame_index)
     held = ExpertOutput(*(jnp.asarray(hold_frames(np.asarray(f), fidx, episodes.num_steps))
