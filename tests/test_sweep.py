@@ -259,13 +259,18 @@ def test_process_sweep_pinned_to_a_device(config, tmp_path):
 
 
 @pytest.mark.slow
-def test_a_second_sweep_loads_what_the_first_compiled(config, tmp_path):
-    """Two sweeps, each its own worker process, sharing ``--compile-cache``."""
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_a_second_sweep_loads_what_the_first_compiled(config, tmp_path, backend):
+    """Two sweeps, each its own worker process (a local one, or a task of a local Ray
+    cluster that the sweep starts and stops), sharing ``--compile-cache``."""
+    if backend == "ray":
+        pytest.importorskip("ray")
     cache, points = tmp_path / "xla", []
     for name in ("first", "second"):
         out = tmp_path / name
         r = _cli(["sweep", config, "--grid", "train_gate.hidden=[8]", "--out", str(out),
-                  "--workers", "1", "--compile-cache", str(cache)], cwd=str(tmp_path))
+                  "--workers", "1", "--backend", backend, "--compile-cache", str(cache)],
+                 cwd=str(tmp_path))
         assert r.returncode == 0, r.stderr[-2000:]
         with open(out / "results.csv") as f:
             (row,) = csv.DictReader(f)
