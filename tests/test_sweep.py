@@ -1,6 +1,7 @@
 """Sweeps: grid parsing, the vmapped gate sweep against sequential training, the
 command line's outputs and errors, and the process backends (local pool, Ray)."""
 
+import contextlib
 import csv
 import json
 import os
@@ -258,23 +259,59 @@ def test_process_sweep_pinned_to_a_device(config, tmp_path):
     assert json.loads((out / "sweep.json").read_text())["devices"] == 1
 
 
+@contextlib.contextmanager
+def _ray_head():
+    """A one-CPU Ray head node in its own process, started from an environment without
+    JAX's compilation-cache variables (as a node of a cluster started elsewhere would
+    be); yields its address and stops it afterwards."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {k: v for k, v in os.environ.items()
+           if k != "JAX_COMPILATION_CACHE_DIR" and not k.startswith("JAX_PERSISTENT_CACHE_")}
+    env["JAX_PLATFORMS"] = "cpu"
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}",
+                             "--node-ip-address=127.0.0.1", "--num-cpus=1",
+                             "--include-dashboard=false"], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        lines = []
+        for line in head.stdout:  # the head prints this once it accepts drivers
+            lines.append(line)
+            if "Ray runtime started" in line:
+                break
+        else:
+            raise RuntimeError("the Ray head did not start:\n" + "".join(lines[-20:]))
+        yield f"127.0.0.1:{port}"
+    finally:
+        head.terminate()  # --block: stopping the command stops the node's processes
+        head.wait(timeout=60)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_a_second_sweep_loads_what_the_first_compiled(config, tmp_path, backend):
-    """Two sweeps, each its own worker process (a local one, or a task of a local Ray
-    cluster that the sweep starts and stops), sharing ``--compile-cache``."""
+    """Two sweeps, each its own worker process, sharing ``--compile-cache``. With Ray
+    the points run on a head node started beforehand from an environment without the
+    cache's settings (``--address``), so its workers get them only from the sweep's
+    runtime environment, as the nodes of a real cluster would."""
     if backend == "ray":
         pytest.importorskip("ray")
     cache, points = tmp_path / "xla", []
-    for name in ("first", "second"):
-        out = tmp_path / name
-        r = _cli(["sweep", config, "--grid", "train_gate.hidden=[8]", "--out", str(out),
-                  "--workers", "1", "--backend", backend, "--compile-cache", str(cache)],
-                 cwd=str(tmp_path))
-        assert r.returncode == 0, r.stderr[-2000:]
-        with open(out / "results.csv") as f:
-            (row,) = csv.DictReader(f)
-        points.append(json.loads((out / row["point"] / "metrics.json").read_text()))
+    with (_ray_head() if backend == "ray" else contextlib.nullcontext()) as address:
+        for name in ("first", "second"):
+            out = tmp_path / name
+            extra = ["--address", address] if address else []
+            r = _cli(["sweep", config, "--grid", "train_gate.hidden=[8]", "--out", str(out),
+                      "--workers", "1", "--backend", backend, "--compile-cache", str(cache),
+                      *extra], cwd=str(tmp_path))
+            assert r.returncode == 0, r.stderr[-2000:]
+            with open(out / "results.csv") as f:
+                (row,) = csv.DictReader(f)
+            points.append(json.loads((out / row["point"] / "metrics.json").read_text()))
     loads = [sum(m["profile_cache_loads"].values()) for m in points]
     compiled = [sum(m["profile_compilations"].values()) for m in points]
     # the second compiles nothing: it loads every program the first compiled
