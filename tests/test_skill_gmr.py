@@ -57,6 +57,60 @@ def test_skill_detectors_match_single_fits_and_detect():
     assert pred[:, 47:].mean() < 0.1
 
 
+
+def test_detect_all_agrees_with_the_single_calls_and_references():
+    """``skill_gmr_detect_all`` (one program for the flattening, one for the fusion):
+    its fused output is ``skill_gmr_detect``'s, its modalities are
+    ``skill_gmr_detect_modalities``', the fusion follows the paper's rule (numpy), and
+    the component is the argmax of P(k | x_in) of the frame's skill (scipy, float64)."""
+    from scipy.stats import multivariate_normal
+
+    def with_second_force(ep, seed):
+        f = np.asarray(ep.features)
+        extra = 0.5 * f[..., 1:] + np.random.default_rng(seed).normal(size=f[..., 1:].shape) * 0.05
+        return ep.replace(features=np.concatenate([f, extra], -1).astype(np.float32),
+                           feature_names=("pose", "force", "force2"))
+
+    train = with_second_force(make_episodes(0, b=8), 0)
+    model = G.fit_skill_gmr(train, inputs=["pose"],
+                            modalities={"f1": ["force"], "f2": ["force2"]},
+                            num_components=3, key=jax.random.key(0))
+    test = with_second_force(make_episodes(1, b=5, t=50, push=slice(30, 40)), 1)
+    fused, per, comp = G.skill_gmr_detect_all(model, test)
+    alone = G.skill_gmr_detect(model, test)
+    modal = G.skill_gmr_detect_modalities(model, test)
+    assert list(per) == ["f1", "f2"] == list(modal)
+    for a, b in zip(fused, alone):
+        assert a.shape == (5, 50)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for name in per:
+        for a, b in zip(per[name], modal[name]):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the paper's fusion, by hand
+    stack = lambda field: np.stack([np.asarray(getattr(per[n], field)) for n in per])  # noqa: E731
+    pred, conf, eps = stack("pred"), stack("conf"), stack("eps")
+    any_pred = pred.any(0)
+    np.testing.assert_array_equal(np.asarray(fused.pred), any_pred)
+    want_conf = np.where(any_pred, np.where(pred, conf, -np.inf).max(0), conf.max(0))
+    np.testing.assert_array_equal(np.asarray(fused.conf), want_conf)
+    top = eps.argmax(0)
+    np.testing.assert_array_equal(np.asarray(fused.eps), np.take_along_axis(eps, top[None], 0)[0])
+    # the active component: argmax_k pi_k N(x_in; mu_k^in, Sigma_k^in) of the frame's skill
+    g = model.detectors.gmm
+    x = np.asarray(test.features, np.float64)[..., 0].ravel()
+    skill = np.asarray(test.skill).ravel()
+    want = np.empty(x.shape, np.int64)
+    for s_ in (0, 1):
+        w = np.asarray(g.weights[s_], np.float64); mu = np.asarray(g.means[s_], np.float64)
+        cov = np.asarray(g.covariances[s_], np.float64)
+        logp = np.stack([np.log(w[k]) + multivariate_normal(mu[k, :1], cov[k, :1, :1]).logpdf(
+            x[:, None]) for k in range(w.size)], -1)
+        want[skill == s_] = logp.argmax(-1)[skill == s_]
+    got = np.asarray(comp).ravel()
+    assert comp.shape == (5, 50) and comp.dtype == np.int32
+    # frames whose two best components are within float32 rounding may differ
+    assert (got == want).mean() > 0.99
+
 def test_skill_gmr_errors():
     train = make_episodes(0)
     with pytest.raises(ValueError, match="feature 'speed' is not one of"):

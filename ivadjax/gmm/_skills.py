@@ -8,6 +8,7 @@ detector of each frame's skill.
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping, Sequence
 
 import flax.struct
@@ -144,12 +145,20 @@ def _flat_inputs(model: SkillGMR, episodes: Episodes):
     if feats.ndim != 3 or feats.shape[-1] != len(model.feature_names):
         raise ValueError(f"episodes.features must be [B, T, {len(model.feature_names)}], "
                          f"got shape {tuple(feats.shape)}")
-    if not bool(jnp.all(jnp.isfinite(feats))):
+    finite, x_in, x_out, skill = _flatten(feats, jnp.asarray(episodes.skill),
+                                          tuple(model.input_index), tuple(model.output_index))
+    if not bool(finite):
         raise ValueError("episodes.features must be finite")
-    b, t, f = feats.shape
-    flat = feats.reshape(b * t, f)
-    return (flat[:, jnp.array(model.input_index)], flat[:, jnp.array(model.output_index)],
-            jnp.asarray(episodes.skill).reshape(-1).astype(jnp.int32), (b, t))
+    return x_in, x_out, skill, feats.shape[:2]
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _flatten(feats, skill, input_index, output_index):
+    """``feats [B, T, F]`` and ``skill [B, T]`` as frames ``[B*T, ...]``, in one program:
+    (all finite, x_in, x_out, skill int32)."""
+    flat = feats.reshape(-1, feats.shape[-1])
+    return (jnp.all(jnp.isfinite(feats)), flat[:, jnp.array(input_index)],
+            flat[:, jnp.array(output_index)], skill.reshape(-1).astype(jnp.int32))
 
 
 def skill_gmr_detect(model: SkillGMR, episodes: Episodes) -> ExpertOutput:
@@ -198,9 +207,17 @@ def skill_gmr_detect_all(model: SkillGMR, episodes: Episodes):
     """
     x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
     per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
-    fused = _fuse_modalities(per)
-    names = model.detectors.modality_names
-    comp = _skill_components(model, x_in, skill).reshape(b, t)
-    return (ExpertOutput(*(x.reshape(b, t) for x in fused)),
-            {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)},
-            comp)
+    comp = _skill_components(model, x_in, skill)
+    fused, per, comp = _fuse_and_shape(per, comp, b, t)
+    return fused, dict(zip(model.detectors.modality_names, per)), comp
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _fuse_and_shape(per: ExpertOutput, comp, b: int, t: int):
+    """The modalities fused, each modality's output and the components, fields ``[N]`` as
+    ``[B, T]``, in one program (the fusion only selects among its inputs, so it decides
+    as when called alone)."""
+    fused = ExpertOutput(*(x.reshape(b, t) for x in _fuse_modalities(per)))
+    each = tuple(ExpertOutput(*(f[m].reshape(b, t) for f in per))
+                 for m in range(per.score.shape[0]))
+    return fused, each, comp.reshape(b, t)
