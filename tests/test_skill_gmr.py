@@ -57,7 +57,6 @@ def test_skill_detectors_match_single_fits_and_detect():
     assert pred[:, 47:].mean() < 0.1
 
 
-
 def test_detect_all_agrees_with_the_single_calls_and_references():
     """``skill_gmr_detect_all`` (one program for the flattening, one for the fusion):
     its fused output is ``skill_gmr_detect``'s, its modalities are
@@ -95,21 +94,27 @@ def test_detect_all_agrees_with_the_single_calls_and_references():
     np.testing.assert_array_equal(np.asarray(fused.conf), want_conf)
     top = eps.argmax(0)
     np.testing.assert_array_equal(np.asarray(fused.eps), np.take_along_axis(eps, top[None], 0)[0])
+    np.testing.assert_array_equal(np.asarray(fused.score),
+                                  np.take_along_axis(stack("score"), top[None], 0)[0])
     # the active component: argmax_k pi_k N(x_in; mu_k^in, Sigma_k^in) of the frame's skill
     g = model.detectors.gmm
     x = np.asarray(test.features, np.float64)[..., 0].ravel()
     skill = np.asarray(test.skill).ravel()
     want = np.empty(x.shape, np.int64)
+    margin = np.empty(x.shape)  # log-probability of the best component over the second
     for s_ in (0, 1):
         w = np.asarray(g.weights[s_], np.float64); mu = np.asarray(g.means[s_], np.float64)
         cov = np.asarray(g.covariances[s_], np.float64)
         logp = np.stack([np.log(w[k]) + multivariate_normal(mu[k, :1], cov[k, :1, :1]).logpdf(
             x[:, None]) for k in range(w.size)], -1)
+        top2 = np.sort(logp, -1)[:, -2:]
         want[skill == s_] = logp.argmax(-1)[skill == s_]
+        margin[skill == s_] = (top2[:, 1] - top2[:, 0])[skill == s_]
     got = np.asarray(comp).ravel()
     assert comp.shape == (5, 50) and comp.dtype == np.int32
-    # frames whose two best components are within float32 rounding may differ
-    assert (got == want).mean() > 0.99
+    # only a frame whose two best components tie to float32 rounding may differ
+    assert np.all((got == want) | (margin < 1e-4))
+
 
 def test_skill_gmr_errors():
     train = make_episodes(0)
