@@ -260,11 +260,13 @@ def test_process_sweep_pinned_to_a_device(config, tmp_path):
 
 
 @contextlib.contextmanager
-def _ray_head():
+def _ray_head(log_path, timeout_s=120):
     """A one-CPU Ray head node in its own process, started from an environment without
     JAX's compilation-cache variables (as a node of a cluster started elsewhere would
-    be); yields its address and stops it afterwards."""
+    be); yields its address and stops it afterwards. Its output goes to ``log_path``
+    (a pipe nobody reads could fill and stall the node)."""
     import socket
+    import time
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -273,22 +275,26 @@ def _ray_head():
            if k != "JAX_COMPILATION_CACHE_DIR" and not k.startswith("JAX_PERSISTENT_CACHE_")}
     env["JAX_PLATFORMS"] = "cpu"
     ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
-    head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}",
-                             "--node-ip-address=127.0.0.1", "--num-cpus=1",
-                             "--include-dashboard=false"], env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    with open(log_path, "w") as log:
+        head = subprocess.Popen([ray_cli, "start", "--head", "--block", f"--port={port}",
+                                 "--node-ip-address=127.0.0.1", "--num-cpus=1",
+                                 "--include-dashboard=false"], env=env,
+                                stdout=log, stderr=subprocess.STDOUT)
     try:
-        lines = []
-        for line in head.stdout:  # the head prints this once it accepts drivers
-            lines.append(line)
-            if "Ray runtime started" in line:
-                break
-        else:
-            raise RuntimeError("the Ray head did not start:\n" + "".join(lines[-20:]))
+        deadline = time.monotonic() + timeout_s
+        # the head prints this once it accepts drivers
+        while "Ray runtime started" not in log_path.read_text():
+            if head.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the Ray head did not start:\n" + log_path.read_text()[-2000:])
+            time.sleep(0.5)
         yield f"127.0.0.1:{port}"
     finally:
         head.terminate()  # --block: stopping the command stops the node's processes
-        head.wait(timeout=60)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait()
 
 
 @pytest.mark.slow
@@ -301,7 +307,8 @@ def test_a_second_sweep_loads_what_the_first_compiled(config, tmp_path, backend)
     if backend == "ray":
         pytest.importorskip("ray")
     cache, points = tmp_path / "xla", []
-    with (_ray_head() if backend == "ray" else contextlib.nullcontext()) as address:
+    with (_ray_head(tmp_path / "ray_head.log") if backend == "ray"
+          else contextlib.nullcontext()) as address:
         for name in ("first", "second"):
             out = tmp_path / name
             extra = ["--address", address] if address else []
