@@ -129,11 +129,6 @@ def _skill_detect_modalities(model: SkillGMR, x_in, x_out, skill):
     return ExpertOutput(*(pick(f) for f in per_skill))  # [S, M, N] -> [M, N]
 
 
-@jax.jit
-def _skill_detect(model: SkillGMR, x_in, x_out, skill):
-    return _fuse_modalities(_skill_detect_modalities(model, x_in, x_out, skill))
-
-
 def _flat_inputs(model: SkillGMR, episodes: Episodes):
     if tuple(episodes.skill_names) != model.skill_names:
         raise ValueError(f"episodes have skills {list(episodes.skill_names)}, the model "
@@ -172,28 +167,27 @@ def skill_gmr_detect(model: SkillGMR, episodes: Episodes) -> ExpertOutput:
         ``ExpertOutput`` with fields ``[B, T]``.
     """
     x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
-    out = _skill_detect(model, x_in, x_out, skill)
-    return ExpertOutput(*(x.reshape(b, t) for x in out))
+    fused, _ = _fuse_and_shape(_skill_detect_modalities(model, x_in, x_out, skill), b, t)
+    return fused
 
 
 def skill_gmr_detect_modalities(model: SkillGMR, episodes: Episodes) -> dict:
     """Like ``skill_gmr_detect`` per output modality: ``{name: ExpertOutput[B, T]}``."""
     x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
-    per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
-    names = model.detectors.modality_names
-    return {n: ExpertOutput(*(f[m].reshape(b, t) for f in per)) for m, n in enumerate(names)}
+    _, each = _fuse_and_shape(_skill_detect_modalities(model, x_in, x_out, skill), b, t)
+    return dict(zip(model.detectors.modality_names, each))
 
 
-@jax.jit
-def _skill_components(model: SkillGMR, x_in, skill):
-    """The active component ``k = argmax_k P(k | x_in)`` of each frame's skill ``[N]``."""
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _skill_components(model: SkillGMR, x_in, skill, b: int, t: int):
+    """The active component ``k = argmax_k P(k | x_in)`` of each frame's skill ``[B, T]``."""
     def one(det):
         i = det.num_inputs
         cond = _condition(det.gmm, x_in, tuple(range(i)), tuple(range(i, i + det.num_outputs)))
         return jnp.argmax(cond.weights, axis=1).astype(jnp.int32)
 
     per_skill = jax.vmap(one)(model.detectors)  # [S, N]
-    return jnp.take_along_axis(per_skill, skill[None], axis=0)[0]
+    return jnp.take_along_axis(per_skill, skill[None], axis=0)[0].reshape(b, t)
 
 
 def skill_gmr_detect_all(model: SkillGMR, episodes: Episodes):
@@ -206,18 +200,17 @@ def skill_gmr_detect_all(model: SkillGMR, episodes: Episodes):
         whose threshold ``D_max^k`` applies (eq. 4).
     """
     x_in, x_out, skill, (b, t) = _flat_inputs(model, episodes)
-    per = _skill_detect_modalities(model, x_in, x_out, skill)  # fields [M, N]
-    comp = _skill_components(model, x_in, skill)
-    fused, per, comp = _fuse_and_shape(per, comp, b, t)
-    return fused, dict(zip(model.detectors.modality_names, per)), comp
+    fused, each = _fuse_and_shape(_skill_detect_modalities(model, x_in, x_out, skill), b, t)
+    comp = _skill_components(model, x_in, skill, b, t)
+    return fused, dict(zip(model.detectors.modality_names, each)), comp
 
 
-@functools.partial(jax.jit, static_argnums=(2, 3))
-def _fuse_and_shape(per: ExpertOutput, comp, b: int, t: int):
-    """The modalities fused, each modality's output and the components, fields ``[N]`` as
-    ``[B, T]``, in one program (the fusion only selects among its inputs, so it decides
-    as when called alone)."""
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _fuse_and_shape(per: ExpertOutput, b: int, t: int):
+    """The modalities fused and each modality's output, fields ``[M, N]`` as ``[B, T]``,
+    in one program that every detect function shares (the fusion only selects among its
+    inputs, so it decides the same in any program)."""
     fused = ExpertOutput(*(x.reshape(b, t) for x in _fuse_modalities(per)))
     each = tuple(ExpertOutput(*(f[m].reshape(b, t) for f in per))
                  for m in range(per.score.shape[0]))
-    return fused, each, comp.reshape(b, t)
+    return fused, each
