@@ -60,8 +60,12 @@ def stage_output(probs, expected) -> ExpertOutput:
     ``max_x O(x) / |g(s)|`` (eq. 9); otherwise anomaly, confidence the probability
     mass outside ``g(s)`` (eq. 10). ``score`` is that mass and ``eps = score / 0.5``.
     """
-    probs = jnp.asarray(probs)
-    expected = jnp.asarray(expected, bool)
+    return _stage_output(jnp.asarray(probs), jnp.asarray(expected, bool))
+
+
+@jax.jit
+def _stage_output(probs, expected) -> ExpertOutput:
+    # one program per shape instead of one per array operation
     top = jnp.argmax(probs, axis=-1)
     in_set = jnp.take_along_axis(expected, top[..., None], axis=-1)[..., 0]
     outside = jnp.sum(jnp.where(expected, 0.0, probs), axis=-1)
