@@ -114,6 +114,12 @@ def check_array(name: str, x, *, rank: int | None = None, dims: str | None = Non
     return x
 
 
+@jax.jit
+def _all_finite(x) -> jax.Array:
+    # one compiled program per shape, not one per operation
+    return jnp.all(jnp.isfinite(x))
+
+
 def check_finite(name: str, x) -> None:
     """Raises if a concrete ``x`` holds NaN or inf (no-op on tracers).
 
@@ -123,7 +129,7 @@ def check_finite(name: str, x) -> None:
     if not is_concrete(x):
         return
     if isinstance(x, jax.Array):
-        if not jnp.issubdtype(x.dtype, jnp.inexact) or bool(jnp.all(jnp.isfinite(x))):
+        if not jnp.issubdtype(x.dtype, jnp.inexact) or bool(_all_finite(x)):
             return
     bad = ~np.isfinite(np.asarray(x))
     if bad.any():
