@@ -58,10 +58,11 @@ def test_skill_detectors_match_single_fits_and_detect():
 
 
 def test_detect_all_agrees_with_the_single_calls_and_references():
-    """``skill_gmr_detect_all`` (one program for the flattening, one for the fusion):
-    its fused output is ``skill_gmr_detect``'s, its modalities are
-    ``skill_gmr_detect_modalities``', the fusion follows the paper's rule (numpy), and
-    the component is the argmax of P(k | x_in) of the frame's skill (scipy, float64)."""
+    """``skill_gmr_detect_all``: the three detect functions share their programs, so
+    each must hand back the right part (fused output as ``skill_gmr_detect``'s,
+    modalities as ``skill_gmr_detect_modalities``'); the fusion follows the paper's rule
+    (numpy), and the component is the argmax of P(k | x_in) of the frame's skill (scipy,
+    float64)."""
     from scipy.stats import multivariate_normal
 
     def with_second_force(ep, seed):
