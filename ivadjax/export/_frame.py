@@ -38,7 +38,7 @@ import numpy as np
 
 from ivadjax.deploy._fused import box_filter_matrix, unflatten
 from ivadjax.deploy._runtime import _factor
-from ivadjax.export._onnx import _mahalanobis_unrolled
+from ivadjax.gmm import mahalanobis_small
 
 __all__ = ["FrameState", "FrameParams", "FrameInput", "FrameOutput", "FrameStep",
            "make_frame_step", "frame_params", "frame_onnx_bytes", "FRAME_GRAPH",
@@ -218,8 +218,8 @@ def _gmr_frame(c, mods, x_in, x_out, skill, thresholds, alpha, conformal):
     dist = []
     for dims in mods:
         sub = jnp.stack([jnp.stack([0.5 * (cov[a, b] + cov[b, a]) for b in dims], -1)
-                         for a in dims], -2)[None]  # [1, m, m]
-        dist.append(_mahalanobis_unrolled(sub, jnp.stack([resid[a] for a in dims])[None])[0])
+                         for a in dims], -2)  # [m, m]
+        dist.append(mahalanobis_small(sub, jnp.stack([resid[a] for a in dims])))
     dist = jnp.stack(dist)  # [M]
     onehot = (jnp.arange(thresholds.shape[-1]) == comp).astype(dist.dtype)  # [K]
     eps = dist / (thresholds[skill] @ onehot)

@@ -7,8 +7,8 @@ inputs, not constants. Everything that does not depend on the frame is factored 
 export time (the inverse Cholesky factor of each component's input covariance, the
 regression gains, the conditional covariances), so the graph needs no Cholesky or
 triangular solve: the per-frame ``m x m`` moment-matched covariance of each modality is
-factored by an unrolled Cholesky (m is small and static: 3 for a force, 1 for a
-distance), which is only elementwise ops.
+factored by an unrolled Cholesky (``ivadjax.gmm.mahalanobis_small``; m is small and
+static: 3 for a force, 1 for a distance), which is only elementwise ops and a sum.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax.gmm import GMRDetector, gmr_confidence
+from ivadjax.gmm import GMRDetector, gmr_confidence, mahalanobis_small
 
 __all__ = ["scoring_function", "export_onnx_bytes", "factors"]
 
@@ -46,25 +46,6 @@ def factors(detector: GMRDetector) -> dict:
     return {"linv": linv, "log_norm": np.log(w) - log_det - 0.5 * i * math.log(2 * math.pi),
             "mu_i": mu[:, :i], "mu_o": mu[:, i:], "gain": gain,
             "cond_cov": 0.5 * (cc + np.swapaxes(cc, 1, 2))}
-
-
-def _mahalanobis_unrolled(cov, r):
-    """``sqrt(r^T cov^-1 r)`` per row, ``cov [N, m, m]``, ``r [N, m]``, by an unrolled
-    Cholesky and forward substitution (elementwise ops only; m is static)."""
-    m = r.shape[1]
-    low = [[None] * m for _ in range(m)]
-    for j in range(m):
-        s = cov[:, j, j] - sum((low[j][p] ** 2 for p in range(j)), jnp.zeros_like(r[:, 0]))
-        low[j][j] = jnp.sqrt(s)
-        for i in range(j + 1, m):
-            t = cov[:, i, j] - sum((low[i][p] * low[j][p] for p in range(j)),
-                                   jnp.zeros_like(r[:, 0]))
-            low[i][j] = t / low[j][j]
-    z = []
-    for i in range(m):
-        t = r[:, i] - sum((low[i][p] * z[p] for p in range(i)), jnp.zeros_like(r[:, 0]))
-        z.append(t / low[i][i])
-    return jnp.sqrt(sum((zi * zi for zi in z), jnp.zeros_like(r[:, 0])))
 
 
 def scoring_function(detector: GMRDetector, dtype=jnp.float32):
@@ -101,7 +82,7 @@ def scoring_function(detector: GMRDetector, dtype=jnp.float32):
         for dims in mods:
             sub = jnp.stack([jnp.stack([0.5 * (cov[:, a, b] + cov[:, b, a]) for b in dims], -1)
                              for a in dims], -2)  # [N, m, m]
-            dist.append(_mahalanobis_unrolled(sub, jnp.stack([resid[:, a] for a in dims], -1)))
+            dist.append(mahalanobis_small(sub, jnp.stack([resid[:, a] for a in dims], -1)))
         dist = jnp.stack(dist)  # [M, N]
         thr = jnp.einsum("nk,mk->mn", onehot, thresholds)  # [M, N]
         eps = dist / thr

@@ -35,6 +35,7 @@ from ivadjax._types import ExpertOutput
 from ivadjax.gmm._em import fit_gmm
 from ivadjax.gmm._gmr import _condition
 from ivadjax.gmm._mixture import GMM
+from ivadjax.gmm._small_linalg import mahalanobis_small
 
 __all__ = ["GMRDetector", "fit_gmr_detector", "make_gmr_detector", "gmr_detect",
            "gmr_detect_modalities"]
@@ -87,9 +88,7 @@ def _distances(det: GMRDetector, x_in: jax.Array, x_out: jax.Array):
     for dims in det.modality_dims:
         idx = jnp.array(dims)
         cov = cond.covariance[:, idx][:, :, idx]  # [N, m, m]
-        chol = jnp.linalg.cholesky(cov)
-        z = jax.scipy.linalg.solve_triangular(chol, resid[:, idx, None], lower=True)[..., 0]
-        dists.append(jnp.sqrt(jnp.sum(z * z, axis=-1)))
+        dists.append(mahalanobis_small(cov, resid[:, idx]))  # no LAPACK call: _small_linalg
     return jnp.stack(dists), k
 
 

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from ivadjax._checks import as_float_array, check_dims
 from ivadjax.gmm._mixture import GMM
+from ivadjax.gmm._small_linalg import solve_lower_small
 
 __all__ = ["Conditional", "condition"]
 
@@ -63,9 +64,10 @@ def _condition(gmm: GMM, x_in: jax.Array, in_dims: tuple, out_dims: tuple) -> Co
     cond_cov = 0.5 * (cond_cov + jnp.swapaxes(cond_cov, 1, 2))
     diff = x_in[:, None, :] - mu_i[None]  # [N, K, I]
     means = mu_o[None] + jnp.einsum("koi,nki->nko", gain, diff)
-    # Marginal input densities in log space: Mahalanobis via a triangular solve.
-    z = jax.vmap(lambda l, d: jax.scipy.linalg.solve_triangular(l, d.T, lower=True).T,
-                 in_axes=(0, 1), out_axes=1)(chol, diff)  # [N, K, I]
+    # Marginal input densities in log space: Mahalanobis by forward substitution over
+    # the N frames (element-wise; a batched LAPACK solve here can deadlock the CPU's
+    # thread pool beside the gain's, see _small_linalg).
+    z = solve_lower_small(chol[None], diff)  # [N, K, I]
     log_det = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=1, axis2=2)), axis=1)  # [K]
     log_marg = (-0.5 * jnp.sum(z * z, -1) - log_det[None]
                 - 0.5 * len(in_dims) * math.log(2.0 * math.pi))

@@ -1,0 +1,98 @@
+"""The unrolled small-matrix algebra of the GMR expert against numpy and scipy (float64),
+and the GMR scoring programs free of batched LAPACK calls over the frames."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+from scipy.spatial.distance import mahalanobis
+
+from ivadjax import gmm as G
+from ivadjax.gmm import _detector, _skills
+from ivadjax.gmm import mahalanobis_small
+from ivadjax.gmm._small_linalg import cholesky_small, solve_lower_small
+
+
+def spd(rng, shape, m):
+    a = rng.normal(size=shape + (m, m))
+    return a @ np.swapaxes(a, -1, -2) / m + 0.2 * np.eye(m)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 6])
+def test_cholesky_matches_numpy(m):
+    a = spd(np.random.default_rng(m), (4, 5), m)
+    got = np.asarray(cholesky_small(jnp.asarray(a, jnp.float32)), np.float64)
+    np.testing.assert_allclose(got, np.linalg.cholesky(a), rtol=2e-5, atol=2e-5)
+    assert np.all(np.triu(got, 1) == 0.0)
+
+
+@pytest.mark.parametrize("m", [1, 3, 5])
+def test_forward_substitution_matches_scipy_and_broadcasts(m):
+    rng = np.random.default_rng(10 + m)
+    l = np.linalg.cholesky(spd(rng, (3,), m))  # [K, m, m]
+    b = rng.normal(size=(7, 3, m))  # [N, K, m]: the factors broadcast over N
+    got = np.asarray(solve_lower_small(jnp.asarray(l, jnp.float32)[None],
+                                       jnp.asarray(b, jnp.float32)), np.float64)
+    want = np.stack([[scipy.linalg.solve_triangular(l[k], b[n, k], lower=True)
+                      for k in range(3)] for n in range(7)])
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_mahalanobis_matches_scipy():
+    rng = np.random.default_rng(3)
+    cov = spd(rng, (50,), 3)
+    r = rng.normal(size=(50, 3))
+    got = np.asarray(mahalanobis_small(jnp.asarray(cov, jnp.float32), jnp.asarray(r, jnp.float32)))
+    want = [mahalanobis(r[i], np.zeros(3), np.linalg.inv(cov[i])) for i in range(50)]
+    np.testing.assert_allclose(got, want, rtol=1e-4)
+
+
+def test_not_positive_definite_gives_nan_like_lapack():
+    a = jnp.asarray([[[1.0, 2.0], [2.0, 1.0]]])  # eigenvalues 3 and -1
+    assert np.isnan(np.asarray(cholesky_small(a))[0, 1, 1])
+    assert np.isnan(np.asarray(jnp.linalg.cholesky(a))).any()
+
+
+def test_bad_shapes_name_the_argument():
+    with pytest.raises(ValueError, match="a must be"):
+        cholesky_small(jnp.zeros((3, 2)))
+    with pytest.raises(ValueError, match="b must end in the matrices' side 3"):
+        solve_lower_small(jnp.eye(3), jnp.zeros((2,)))
+    with pytest.raises(ValueError, match="resid must end"):
+        mahalanobis_small(jnp.eye(2)[None], jnp.zeros((1, 3)))
+
+
+def _lapack_calls_over(text: str, n: int) -> list[str]:
+    """The LAPACK custom calls of a lowered program that touch an axis of size ``n``."""
+    calls = [ln for ln in text.splitlines() if "custom_call @lapack" in ln]
+    return [ln for ln in calls
+            if any(str(n) in re.split(r"x", t)[:-1] for t in re.findall(r"tensor<([^>]*)>", ln))]
+
+
+N_FRAMES = 997  # a size no other axis of these programs has
+
+
+def test_gmr_scoring_has_no_lapack_call_over_the_frames():
+    # Batched LAPACK calls over the frames, two side by side (one per modality, or the
+    # conditioning's two solves), deadlocked XLA's CPU thread pool on 2 cores in the
+    # full experiment; the per-frame algebra is element-wise now (_small_linalg).
+    rng = np.random.default_rng(0)
+    x_in = rng.normal(size=(300, 4)).astype(np.float32)
+    x_out = (x_in @ rng.normal(size=(4, 5)) * 0.3
+             + 0.1 * rng.normal(size=(300, 5))).astype(np.float32)
+    det = G.fit_gmr_detector(x_in, x_out, modalities={"pose": [0, 1, 2], "force": [3, 4]},
+                             num_components=3, key=jax.random.key(0))
+    xi, xo = jnp.zeros((N_FRAMES, 4)), jnp.zeros((N_FRAMES, 5))
+    text = _detector._detect_modalities.lower(det, xi, xo).as_text()
+    assert "custom_call @lapack" in text  # the components' own factors stay (batch K)
+    assert _lapack_calls_over(text, N_FRAMES) == []
+    # Per skill (two stacked copies), as the experiment scores: every frame by every
+    # skill's detector, and the active components of skill_gmr_detect_all.
+    model = _skills.SkillGMR(detectors=jax.tree.map(lambda a: jnp.stack([a, a]), det))
+    skill = jnp.zeros((N_FRAMES,), jnp.int32)
+    for program in (_skills._skill_detect_modalities.lower(model, xi, xo, skill),
+                    _skills._skill_components.lower(model, xi, skill, 1, N_FRAMES)):
+        assert _lapack_calls_over(program.as_text(), N_FRAMES) == []
