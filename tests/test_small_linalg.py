@@ -1,5 +1,6 @@
-"""The unrolled small-matrix algebra of the GMR expert against numpy and scipy (float64),
-and the GMR scoring programs free of batched LAPACK calls over the frames."""
+"""The unrolled small-matrix algebra of the GMR expert (float32) against numpy and scipy
+references in float64, and the GMR scoring programs free of batched LAPACK calls over
+the frames."""
 
 import re
 
@@ -11,8 +12,7 @@ import scipy.linalg
 from scipy.spatial.distance import mahalanobis
 
 from ivadjax import gmm as G
-from ivadjax.gmm import _detector, _skills
-from ivadjax.gmm import mahalanobis_small
+from ivadjax.gmm import _detector, _skills, mahalanobis_small
 from ivadjax.gmm._small_linalg import cholesky_small, solve_lower_small
 
 
@@ -50,10 +50,11 @@ def test_mahalanobis_matches_scipy():
     np.testing.assert_allclose(got, want, rtol=1e-4)
 
 
-def test_not_positive_definite_gives_nan_like_lapack():
+def test_not_positive_definite_gives_nan():
     a = jnp.asarray([[[1.0, 2.0], [2.0, 1.0]]])  # eigenvalues 3 and -1
     assert np.isnan(np.asarray(cholesky_small(a))[0, 1, 1])
-    assert np.isnan(np.asarray(jnp.linalg.cholesky(a))).any()
+    assert np.isnan(np.asarray(mahalanobis_small(a, jnp.ones((1, 2))))).all()
+    assert np.isfinite(np.asarray(mahalanobis_small(a + 2.0 * jnp.eye(2), jnp.ones((1, 2))))).all()
 
 
 def test_bad_shapes_name_the_argument():
@@ -66,10 +67,14 @@ def test_bad_shapes_name_the_argument():
 
 
 def _lapack_calls_over(text: str, n: int) -> list[str]:
-    """The LAPACK custom calls of a lowered program that touch an axis of size ``n``."""
+    """The LAPACK custom calls of a lowered program with an axis of ``n`` or a multiple."""
     calls = [ln for ln in text.splitlines() if "custom_call @lapack" in ln]
+
+    def dims(t):  # "997x3x3xf32" -> [997, 3, 3]
+        return [int(d) for d in t.split("x")[:-1] if d.isdigit()]
+    # A multiple of n also counts: the frames may come flattened with another axis.
     return [ln for ln in calls
-            if any(str(n) in re.split(r"x", t)[:-1] for t in re.findall(r"tensor<([^>]*)>", ln))]
+            if any(d % n == 0 for t in re.findall(r"tensor<([^>]*)>", ln) for d in dims(t))]
 
 
 N_FRAMES = 997  # a size no other axis of these programs has

@@ -8,7 +8,7 @@ export time (the inverse Cholesky factor of each component's input covariance, t
 regression gains, the conditional covariances), so the graph needs no Cholesky or
 triangular solve: the per-frame ``m x m`` moment-matched covariance of each modality is
 factored by an unrolled Cholesky (``ivadjax.gmm.mahalanobis_small``; m is small and
-static: 3 for a force, 1 for a distance), which is only elementwise ops and a sum.
+static: 3 for a force, 1 for a distance), which is elementwise ops, stacks and a sum.
 """
 
 from __future__ import annotations

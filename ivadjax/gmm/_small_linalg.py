@@ -14,8 +14,9 @@ of 100k 3x3 systems in one jitted function are enough to reproduce it).
 The functions here unroll the textbook algorithms over the matrix side ``m`` (known
 when tracing) into element-wise operations on the batch, which XLA fuses; there is
 no library call to wait on, and for the small ``m`` of these experts the unrolled
-form is also cheaper than a batched LAPACK call per tiny matrix. The graph grows as
-``m^2`` operations, so they suit blocks of a few dozen dims at most.
+form is also cheaper than a batched LAPACK call per tiny matrix. The factor takes
+about ``m^3 / 6`` multiply-adds, each its own operation in the graph, so they suit
+blocks of a few dozen dims at most.
 
 Cholesky-Banachiewicz, for ``A = L L^T`` with ``L`` lower triangular:
 
@@ -26,7 +27,10 @@ Forward substitution, for ``L z = b``:
 
     z_j = (b_j - sum_{k<j} L_jk z_k) / L_jj
 
-A matrix that is not positive definite gives NaN, as LAPACK's factor does in jax.
+A pivot below zero gives NaN in that column of the factor and in everything computed
+from it (jax's LAPACK factor makes the whole matrix NaN instead); a pivot of exactly
+zero gives an infinite distance. The covariances here are regularised (EM's
+``reg_covar``), so neither arises from a fitted mixture.
 """
 
 from __future__ import annotations
@@ -121,7 +125,12 @@ def mahalanobis_small(cov: jax.Array, resid: jax.Array) -> jax.Array:
 
     Returns:
         ``[...]`` distances ``||L^{-1} r||`` with ``Sigma = L L^T``.
+
+    Raises:
+        ValueError: ``cov`` is not a batch of square matrices, or ``resid`` does not
+            end in their side.
     """
+    cov, resid = jnp.asarray(cov), jnp.asarray(resid)
     m = _side(cov, "cov")
     _check_rhs(resid, m, "resid")
     z = jnp.stack(_forward(_factor(cov, m), resid, m), axis=-1)
