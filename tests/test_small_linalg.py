@@ -13,7 +13,7 @@ from scipy.spatial.distance import mahalanobis
 
 from ivadjax import gmm as G
 from ivadjax.gmm import _detector, _skills, mahalanobis_small
-from ivadjax.gmm._small_linalg import cholesky_small, solve_lower_small
+from ivadjax.gmm._small_linalg import _factor, solve_lower_small
 
 
 def spd(rng, shape, m):
@@ -21,12 +21,19 @@ def spd(rng, shape, m):
     return a @ np.swapaxes(a, -1, -2) / m + 0.2 * np.eye(m)
 
 
+def factor_matrix(a):
+    """The unrolled factor's entries assembled as ``[..., m, m]`` (zeros above)."""
+    m = a.shape[-1]
+    low = _factor(a, m)
+    return np.stack([np.stack([np.asarray(low[i][j]) if j <= i else np.zeros(a.shape[:-2])
+                               for j in range(m)], -1) for i in range(m)], -2)
+
+
 @pytest.mark.parametrize("m", [1, 2, 3, 6])
 def test_cholesky_matches_numpy(m):
     a = spd(np.random.default_rng(m), (4, 5), m)
-    got = np.asarray(cholesky_small(jnp.asarray(a, jnp.float32)), np.float64)
+    got = factor_matrix(jnp.asarray(a, jnp.float32)).astype(np.float64)
     np.testing.assert_allclose(got, np.linalg.cholesky(a), rtol=2e-5, atol=2e-5)
-    assert np.all(np.triu(got, 1) == 0.0)
 
 
 @pytest.mark.parametrize("m", [1, 3, 5])
@@ -52,14 +59,14 @@ def test_mahalanobis_matches_scipy():
 
 def test_not_positive_definite_gives_nan():
     a = jnp.asarray([[[1.0, 2.0], [2.0, 1.0]]])  # eigenvalues 3 and -1
-    assert np.isnan(np.asarray(cholesky_small(a))[0, 1, 1])
+    assert np.isnan(factor_matrix(a)[0, 1, 1])
     assert np.isnan(np.asarray(mahalanobis_small(a, jnp.ones((1, 2))))).all()
     assert np.isfinite(np.asarray(mahalanobis_small(a + 2.0 * jnp.eye(2), jnp.ones((1, 2))))).all()
 
 
 def test_bad_shapes_name_the_argument():
-    with pytest.raises(ValueError, match="a must be"):
-        cholesky_small(jnp.zeros((3, 2)))
+    with pytest.raises(ValueError, match="cov must be"):
+        mahalanobis_small(jnp.zeros((3, 2)), jnp.zeros((3,)))
     with pytest.raises(ValueError, match="b must end in the matrices' side 3"):
         solve_lower_small(jnp.eye(3), jnp.zeros((2,)))
     with pytest.raises(ValueError, match="resid must end"):

@@ -38,7 +38,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["cholesky_small", "solve_lower_small", "mahalanobis_small"]
+__all__ = ["solve_lower_small", "mahalanobis_small"]
 
 
 def _side(a: jax.Array, name: str) -> int:
@@ -77,23 +77,6 @@ def _forward(low: list, b: jax.Array, m: int) -> list:
 def _check_rhs(b: jax.Array, m: int, name: str):
     if b.shape[-1:] != (m,):
         raise ValueError(f"{name} must end in the matrices' side {m}, got shape {b.shape}")
-
-
-def cholesky_small(a: jax.Array) -> jax.Array:
-    """Lower Cholesky factors of a batch of small symmetric positive definite matrices.
-
-    Args:
-        a: ``[..., m, m]`` matrices (only the lower triangle is read).
-
-    Returns:
-        ``[..., m, m]`` lower triangular ``L`` with ``L L^T = a`` (zeros above).
-    """
-    m = _side(a, "a")
-    low = _factor(a, m)
-    zero = jnp.zeros_like(a[..., 0, 0])
-    rows = [jnp.stack([low[i][j] if j <= i else zero for j in range(m)], axis=-1)
-            for i in range(m)]
-    return jnp.stack(rows, axis=-2)
 
 
 def solve_lower_small(l: jax.Array, b: jax.Array) -> jax.Array:
