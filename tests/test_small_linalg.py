@@ -108,3 +108,22 @@ def test_gmr_scoring_has_no_lapack_call_over_the_frames():
     for program in (_skills._skill_detect_modalities.lower(model, xi, xo, skill),
                     _skills._skill_components.lower(model, xi, skill, 1, N_FRAMES)):
         assert _lapack_calls_over(program.as_text(), N_FRAMES) == []
+
+
+def test_lapack_hang_tool_runs_the_unrolled_form_and_rejects_bad_arguments():
+    """``tools/lapack_hang.py`` (named in docs/gmm.md): the element-wise form finishes
+    in its child process; bad arguments exit 2 with one line. The stalling LAPACK form
+    is not run here (on a 2-core machine it would use up its time limit)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "lapack_hang.py"
+    out = subprocess.run([sys.executable, str(tool), "--variants", "two_unrolled", "--n", "500",
+                          "--calls", "1", "--timeout", "120"],
+                         capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"two_unrolled: finished in [0-9.]+ s", out.stdout), out.stdout
+    bad = subprocess.run([sys.executable, str(tool), "--n", "0"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip() == "--n must be at least 1, got 0"
