@@ -11,7 +11,7 @@ its 95 % Clopper-Pearson interval. Then the confidence slope of eq. 5 is fitted 
 10 bins over [0.5, 1]) is measured before and after on separate test frames.
 
     python benchmarks/calibration.py
-    python benchmarks/calibration.py --plot docs/img/reliability.png
+    python benchmarks/calibration.py --plot docs/img/reliability_gmr.png
 """
 
 from __future__ import annotations

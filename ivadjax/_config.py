@@ -12,6 +12,8 @@ of the algorithms"); gin binds them from outside. The configurables are:
   batch size, patience, onset weighting...);
 - ``run_recording_experiment``: ``ivadjax.pipeline.run_recording_experiment`` (the
   ``'recording'`` kind: experts fitted on a recording's successful runs);
+- ``run_patrol_study``: ``ivadjax.pipeline.run_patrol_study`` (the ``'patrol'`` kind:
+  seed 001's hazard study on the simulated patrols);
 - ``train``: ``train.experiment`` names the kind of experiment a config runs
   (``EXPERIMENTS``; default ``'moe'``).
 
@@ -204,7 +206,7 @@ def operative_config() -> str:
     return gin.operative_config_str()
 
 
-# --- sweeps (``ivadjax sweep``, ``ivadjax/_sweep.py``) -----------------------
+# --- sweeps (``ivadjax sweep``, ``ivadjax/sweep.py``) -----------------------
 
 
 def bound_arguments(name: str) -> dict:

@@ -58,7 +58,7 @@ def _add_gin(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gin", action="append", default=[], metavar="FILE",
                    help="gin config file (repeatable), parsed after the shipped default")
     p.add_argument("--gin-param", action="append", default=[], metavar="BINDING",
-                   help="gin binding such as 'run_demo.num_train = 48' (repeatable)")
+                   help="gin binding such as 'train_gate.hidden = 32' (repeatable)")
 
 
 def _add_devices(p: argparse.ArgumentParser) -> None:
@@ -293,7 +293,7 @@ def _cmd_eval_folder(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from ivadjax import _sweep
+    from ivadjax import sweep as _sweep
 
     grid = _sweep.parse_grid(args.grid)
     out = args.out or os.path.join("runs", "sweep-" + os.path.splitext(

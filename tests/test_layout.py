@@ -27,7 +27,7 @@ LAYERS = {
     "eval": 4, "moe": 4,
     "export": 5,
     "pipeline": 6,
-    "_demo": 7, "_config": 8, "_sweep": 8.5, "cli": 9,
+    "_demo": 7, "_config": 8, "sweep": 8.5, "cli": 9,
 }
 
 

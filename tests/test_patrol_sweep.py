@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from ivadjax import _sweep as S
+from ivadjax import sweep as S
 from ivadjax.pipeline import _patrol as P
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -14,7 +14,7 @@ import pytest
 
 from ivadjax import pipeline as P
 from ivadjax.cli import main
-from ivadjax import _sweep as S
+from ivadjax import sweep as S
 from ivadjax.pipeline._serialize import load_tree
 
 SIZES = dict(demos=6, calibration=2, stage_train=0, gate_train=16, validation=8, test=12)

@@ -24,7 +24,7 @@ Each stage is a plain function over typed results, testable on tiny episodes:
   and ``method_outputs`` write scored episodes to MCAP (``--mcap N``).
 
 Sweeps over gin bindings drive these stages from above the config module:
-``ivadjax/_sweep.py`` (``ivadjax sweep``).
+``ivadjax/sweep.py`` (``ivadjax sweep``, and from Python).
 """
 
 from ivadjax.pipeline._calibrate_run import calibrate_run, load_calibrated

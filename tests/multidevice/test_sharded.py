@@ -226,7 +226,7 @@ def test_sweep_points_split_over_devices():
 def test_experiment_and_vmapped_sweep_over_the_mesh():
     """``prepare_experiment(devices=8)`` carries the mesh in its context, and the
     sweep's gates split over it equal those trained on one device."""
-    from ivadjax import _sweep as S
+    from ivadjax import sweep as S
     from ivadjax import pipeline as P
 
     sizes = dict(demos=4, calibration=1, stage_train=0, gate_train=12, validation=4, test=4)
@@ -253,7 +253,7 @@ def _probe(tag):
 def test_process_sweep_workers_pinned_to_devices():
     """The local process pool with devices: every point in a fresh process that puts
     its arrays on its own device, both devices used."""
-    from ivadjax import _sweep as S
+    from ivadjax import sweep as S
 
     out = S._pinned(_probe, ("x",), "cpu", 5, "5", 1)
     assert out == {"tag": "x", "array_on": str(jax.devices()[5]), "device": "cpu:5"}
