@@ -26,6 +26,7 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import tokenize
 from typing import Sequence
 
 import gin
@@ -96,6 +97,8 @@ def parse(files: Sequence[str], bindings: Sequence[str]) -> None:
     ``experiments/``.
     """
     for f in files:
+        if os.path.isdir(f):
+            raise ValueError(f"gin config file {f!r} is a folder, not a file")
         if not os.path.isfile(f):
             raise ValueError(f"gin config file {f!r} does not exist")
     gin.clear_config()
@@ -110,7 +113,8 @@ def parse(files: Sequence[str], bindings: Sequence[str]) -> None:
     logging.disable(logging.ERROR)
     try:
         gin.parse_config_files_and_bindings(list(files), list(bindings))
-    except (ValueError, NameError, SyntaxError, TypeError, KeyError, IOError) as err:
+    except (ValueError, NameError, SyntaxError, TypeError, KeyError, IOError,
+            tokenize.TokenError) as err:  # TokenError: an unclosed bracket
         raise ValueError(f"bad gin configuration: {err}") from None
     finally:
         logging.disable(logging.NOTSET)

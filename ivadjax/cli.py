@@ -228,6 +228,15 @@ def _listing(folder: str) -> str:
     return ", ".join(n + "/" if os.path.isdir(os.path.join(folder, n)) else n for n in names)
 
 
+def _check_out_folder(out: str, overwrite: bool) -> None:
+    """An output folder that exists must be empty unless ``--overwrite``."""
+    if os.path.lexists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out!r} is a file, not a folder")
+    if os.path.isdir(out) and os.listdir(out) and not overwrite:
+        raise ValueError(f"{out!r} exists and is not empty; choose another --out or pass "
+                         "--overwrite")
+
+
 def _cmd_eval(args) -> int:
     if args.target == "folder":
         if args.mcap:
@@ -249,9 +258,7 @@ def _cmd_eval_run(args) -> int:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     out = args.out or os.path.join(args.target, f"eval-seed{args.seed}")
-    if os.path.exists(out) and os.listdir(out) and not args.overwrite:
-        raise ValueError(f"{out!r} exists and is not empty; choose another --out or pass "
-                         "--overwrite")
+    _check_out_folder(out, args.overwrite)
     task = sim.make_task(run.manifest["task"])
     needs_frames = any(pipeline.get_expert(n).needs_frames for n in run.experts)
     episodes = pipeline.simulate_splits(task, jax.random.key(args.seed),
@@ -281,6 +288,7 @@ def _cmd_eval_folder(args) -> int:
 
     if args.out is None:
         raise ValueError("eval folder needs --out DIR")
+    _check_out_folder(args.out, args.overwrite)
 
     weights = None if args.weights in ("none", "random") else args.weights
     metrics = evaluate_image_folder(args.root, args.out, backbone=args.backbone,
@@ -328,12 +336,22 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _check_apart(out: str, run: str) -> None:
+    """``--out`` may not be the run folder, lie inside it or contain it: replacing it
+    would delete the run being read."""
+    o, r = os.path.realpath(out), os.path.realpath(run)
+    if o == r or o.startswith(r + os.sep) or r.startswith(o + os.sep):
+        raise ValueError(f"--out {out!r} overlaps the run folder {run!r}; write the export "
+                         f"elsewhere")
+
+
 def _cmd_export(args) -> int:
     from ivadjax import export
     from ivadjax.pipeline import load_calibrated, load_run
 
     if args.coreset_ratio is not None and not 0.0 < args.coreset_ratio <= 1.0:
         raise ValueError(f"--coreset-ratio must be in (0, 1], got {args.coreset_ratio}")
+    _check_apart(args.out, args.run)
     if os.path.lexists(args.out) and not args.overwrite:
         raise ValueError(f"{args.out!r} exists; pass --overwrite to replace it")
     cal = load_calibrated(args.run)
@@ -369,7 +387,13 @@ def _cmd_bench(args) -> int:
     if args.name not in names:
         raise ValueError(f"unknown benchmark {args.name!r}; choose from {names}")
     sys.argv = [os.path.join(folder, f"{args.name}.py"), *args.rest]
-    runpy.run_path(sys.argv[0], run_name="__main__")
+    # as `python benchmarks/NAME.py` would: the script's folder first on the path, so
+    # that its shared helpers (benchmarks/_timing.py) import
+    sys.path.insert(0, folder)
+    try:
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    finally:
+        sys.path.remove(folder)
     return 0
 
 
@@ -380,6 +404,17 @@ def _cmd_inspect(args) -> int:
     return 0
 
 
+def _seed(text: str) -> int:
+    """A seed as JAX's PRNG keys take it: an integer in [0, 2**32)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if not 0 <= value < 2 ** 32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**32), got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ivadjax", description="Anomaly detection for robot "
                                 "task executions: experts, fusion, evaluation.")
@@ -388,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the shipped MoE experiment for both simulated tasks")
     d.add_argument("--quick", action="store_true",
                    help="experiments/moe/quick.gin: a few minutes on a CPU")
-    d.add_argument("--seed", type=int, default=None, help="seed (default: the config's, 0)")
+    d.add_argument("--seed", type=_seed, default=None, help="seed (default: the config's, 0)")
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     d.add_argument("--tasks", nargs="+", default=["box_grasp", "pour"])
     d.add_argument("--overwrite", action="store_true", help="replace earlier results")
@@ -404,7 +439,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="run an experiment config into a run folder")
     t.add_argument("config", help="a .gin file, e.g. experiments/moe/box_grasp.gin")
     t.add_argument("--out", default=None, help="run folder (default runs/CONFIG_NAME)")
-    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--seed", type=_seed, default=None)
     t.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     t.add_argument("--mcap", type=int, default=0, metavar="N",
                    help="write N test episodes (round-robin over anomaly kinds) "
@@ -423,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default=None)
     e.add_argument("--episodes", type=int, default=100,
                    help="new simulated episodes of the run's task (default 100)")
-    e.add_argument("--seed", type=int, default=1, help="seed of the new episodes (default 1)")
+    e.add_argument("--seed", type=_seed, default=1, help="seed of the new episodes (default 1)")
     e.add_argument("--mcap", type=int, default=0, metavar="N",
                    help="write N re-scored episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to OUT/mcap/episode_XXX.mcap")
@@ -447,7 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "'train_gate.learning_rate=[0.003, 0.01]' (repeatable)")
     w.add_argument("--random", type=int, default=None, metavar="N",
                    help="N distinct points drawn uniformly from the grid (default: all)")
-    w.add_argument("--seed", type=int, default=0, help="seed of the --random draws")
+    w.add_argument("--seed", type=_seed, default=0, help="seed of the --random draws")
     w.add_argument("--backend", default="local", choices=["local", "ray"],
                    help="where points that change shapes or data run (default local)")
     w.add_argument("--workers", type=int, default=None,
@@ -480,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--check-episodes", type=int, default=None,
                    help="further fresh normal episodes to measure the achieved rate "
                    "(default as many; 0 skips)")
-    c.add_argument("--seed", type=int, default=1, help="seed of the fresh episodes (default 1)")
+    c.add_argument("--seed", type=_seed, default=1, help="seed of the fresh episodes (default 1)")
     c.add_argument("--overwrite", action="store_true", help="replace RUN/calibrated/")
     _add_compile_cache(c)
     c.set_defaults(func=_cmd_calibrate)
@@ -516,8 +551,12 @@ def main(argv=None) -> int:
     try:
         _compile_cache(getattr(args, "compile_cache", None))
         return args.func(args)
-    except (ValueError, FileNotFoundError, NotADirectoryError) as err:
-        print(f"ivadjax: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:  # OSError: missing, existing or unreadable paths
+        # gin appends "In call to configurable ..." lines to errors raised inside a
+        # configured call: the first part is the message
+        msg = "\n".join(line for line in str(err).splitlines()
+                        if not line.lstrip().startswith("In call to configurable"))
+        print(f"ivadjax: error: {msg}", file=sys.stderr)
         return 2
 
 

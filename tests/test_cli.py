@@ -98,6 +98,12 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["train", "missing.gin"], "does not exist"),
     (["eval", "no_such_run"], "is not a run folder"),
     (["bench", "nope"], "unknown benchmark"),
+    (["train", "experiments/moe/quick.gin", "--gin-param", "run_experiment.seed = [[["],
+     "bad gin configuration"),
+    (["train", "experiments"], "gin config file 'experiments' is a folder, not a file"),
+    (["train", "experiments/moe/quick.gin", "--gin-param", "run_experiment.task = 'juggle'"],
+     "task must be one of"),
+    (["demo", "--seed", "99999999999999999999"], "--seed: must be in [0, 2**32)"),
     (["demo", "--compile-cache", "README.md"],
      "--compile-cache must be a folder, got the file 'README.md'"),
     (["demo", "--devices", "0"], "--devices must be >= 1, got 0"),
@@ -128,6 +134,44 @@ def test_cli_errors_are_one_line_without_traceback(args, message, tmp_path):
                            os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
+    assert "In call to configurable" not in r.stderr  # gin's note on a configured call
+
+
+def test_bench_imports_the_benchmarks_shared_helpers():
+    """``ivadjax bench NAME`` runs the script as ``python benchmarks/NAME.py`` would, so
+    that ``benchmarks/_timing.py`` imports."""
+    r = subprocess.run([sys.executable, "-m", "ivadjax.cli", "bench", "deploy", "--help"],
+                       capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, JAX_PLATFORMS="cpu"),
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 0, r.stderr
+    assert "usage: deploy.py" in r.stdout
+
+
+def test_broken_run_folders_and_outputs_are_refused(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.json").write_text("[1, 2]")
+    assert main(["eval", str(run)]) == 2
+    assert "must hold a JSON object, got list" in capsys.readouterr().err
+    (run / "run.json").write_text('{"format": 1}')
+    assert main(["eval", str(run)]) == 2
+    assert "lacks an entry or has a malformed one (KeyError: 'experts')" in capsys.readouterr().err
+    # an export never replaces the run it reads, even with --overwrite
+    for out in (run, run / "models"):
+        assert main(["export", str(run), "--format", "json", "--out", str(out),
+                     "--overwrite"]) == 2
+        assert "overlaps the run folder" in capsys.readouterr().err
+    assert (run / "run.json").is_file()
+    # eval folder: a non-empty --out needs --overwrite, a file is refused
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "keep.txt").write_text("x")
+    assert main(["eval", "folder", str(tmp_path), "--out", str(full)]) == 2
+    assert "exists and is not empty" in capsys.readouterr().err
+    assert main(["eval", "folder", str(tmp_path), "--out", str(full / "keep.txt")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert (full / "keep.txt").read_text() == "x"
 
 
 _CACHED = """

@@ -185,10 +185,22 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
             manifest = json.load(f)
     except json.JSONDecodeError as err:
         raise ValueError(f"{path!r} is not valid JSON: {err}") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path!r} must hold a JSON object, got {type(manifest).__name__}")
     fmt = manifest.get("format")
     if not isinstance(fmt, int) or fmt > RUN_FORMAT:
         raise ValueError(f"{path!r} has run format {fmt!r}; this ivadjax reads up to "
                          f"{RUN_FORMAT}")
+    try:
+        return _load_parts(run_dir, manifest, backbone)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError(f"{path!r} lacks an entry or has a malformed one "
+                         f"({type(err).__name__}: {err})") from None
+
+
+def _load_parts(run_dir: str, manifest: dict, backbone) -> Run:
+    from ivadjax.pipeline._experts import Context
+
     experts = {}
     for name in manifest["experts"]:
         p = os.path.join(run_dir, "models", f"{name}.npz")

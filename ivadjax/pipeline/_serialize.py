@@ -13,6 +13,7 @@ import dataclasses
 import importlib
 import json
 import os
+import zipfile
 from typing import Any, Mapping
 
 import numpy as np
@@ -137,7 +138,7 @@ def load_tree(path: str, *, as_jax: bool = True) -> Any:
     try:
         with np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:  # cut short, empty
         raise ValueError(f"cannot read saved state {path!r}: {err}") from None
     if "__desc__" not in arrays:
         raise ValueError(f"{path!r} is not an ivadjax saved state (no description)")
