@@ -337,10 +337,12 @@ def _cmd_calibrate(args) -> int:
 
 
 def _check_apart(out: str, run: str) -> None:
-    """``--out`` may not be the run folder, lie inside it or contain it: replacing it
-    would delete the run being read."""
+    """``--out`` may not be the run folder, contain it or name something the run holds:
+    replacing it would delete (part of) the run being read."""
+    if not os.path.isfile(os.path.join(run, "run.json")):
+        return  # not a run folder: loading it says so
     o, r = os.path.realpath(out), os.path.realpath(run)
-    if o == r or o.startswith(r + os.sep) or r.startswith(o + os.sep):
+    if o == r or r.startswith(o + os.sep) or (o.startswith(r + os.sep) and os.path.lexists(o)):
         raise ValueError(f"--out {out!r} overlaps the run folder {run!r}; write the export "
                          f"elsewhere")
 
@@ -549,6 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        for flag in ("out", "path", "run", "root", "target"):
+            if getattr(args, flag, None) == "":
+                raise ValueError(f"{'--' if flag == 'out' else ''}{flag} must not be empty")
         _compile_cache(getattr(args, "compile_cache", None))
         return args.func(args)
     except (ValueError, OSError) as err:  # OSError: missing, existing or unreadable paths

@@ -694,6 +694,10 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
         raise ValueError(f"--grid {next(iter(grid))}: the config runs the patrol study "
                          "(train.experiment = 'patrol'), which trains no gate; sweep "
                          "run_patrol_study.* parameters (docs/patrol.md)")
+    if vmapped and (address is not None or gpus_per_point is not None):
+        raise ValueError("--address and --gpus-per-point place process points on a Ray "
+                         "cluster; this grid trains every gate in one vmapped program here "
+                         f"({', '.join(grid)})")
     if backend == "ray" and not vmapped:
         if devices is not None:
             raise ValueError("--devices spreads the points over this machine's devices "

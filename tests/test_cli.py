@@ -98,6 +98,7 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["train", "missing.gin"], "does not exist"),
     (["eval", "no_such_run"], "is not a run folder"),
     (["bench", "nope"], "unknown benchmark"),
+    (["inspect", ""], "path must not be empty"),
     (["train", "experiments/moe/quick.gin", "--gin-param", "run_experiment.seed = [[["],
      "bad gin configuration"),
     (["train", "experiments"], "gin config file 'experiments' is a folder, not a file"),
@@ -155,6 +156,7 @@ def test_broken_run_folders_and_outputs_are_refused(tmp_path, capsys):
     assert main(["eval", str(run)]) == 2
     assert "must hold a JSON object, got list" in capsys.readouterr().err
     (run / "run.json").write_text('{"format": 1}')
+    (run / "models").mkdir()
     assert main(["eval", str(run)]) == 2
     assert "lacks an entry or has a malformed one (KeyError: 'experts')" in capsys.readouterr().err
     # an export never replaces the run it reads, even with --overwrite

@@ -51,6 +51,9 @@ def test_calibrate_writes_the_calibrated_detector_into_the_run(run_dir, capsys):
     assert "99" in _err(capsys)
     assert cli.main(["calibrate", run_dir, "--false-alarm-rate", "1.5"]) == 2
     assert "false_alarm_rate" in _err(capsys)
+    # a rate that would need more episodes than a calibration simulates: refused at once
+    assert cli.main(["calibrate", run_dir, "--false-alarm-rate", "1e-300", "--overwrite"]) == 2
+    assert "needs 1e+300 calibration episodes, more than the 100000" in _err(capsys)
 
 
 @pytest.mark.parametrize("fmt,name", [("ros2", "f.yaml"), ("json", "f.json"), ("npz", "f.npz")])

@@ -189,6 +189,8 @@ def _cli(args, cwd):
     (["sweep", "CFG", "--grid", "gmr.num_components=[1]", "--address", "auto"],
      "--address needs --backend ray"),
     (["sweep", "CFG"], "a sweep needs at least one --grid"),
+    (["sweep", "CFG", "--grid", "train_gate.seed=[0, 1]", "--backend", "ray", "--address",
+      "garbage"], "this grid trains every gate in one vmapped program here"),
     (["sweep", "CFG", "--grid", "train_gate.seed=[0]", "--devices", "0"],
      "--devices must be a positive integer, got 0"),
     (["sweep", "CFG", "--grid", "train_gate.seed=[0]", "--devices", "2"],

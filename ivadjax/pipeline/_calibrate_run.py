@@ -38,6 +38,9 @@ __all__ = ["calibrate_run", "load_calibrated", "CALIBRATED_DIR"]
 
 CALIBRATED_DIR = "calibrated"
 
+#: The most fresh episodes a calibration simulates (per split).
+MAX_EPISODES = 100_000
+
 
 def _achieved(model, episodes, level: str) -> dict:
     from ivadjax import calib, gmm
@@ -123,14 +126,18 @@ def calibrate_run(run_dir: str, false_alarm_rate: float, *, per: str = "episode"
                     high_open=True)
     per = check_choice("per", per, ("episode", "frame"))
     need = calib.min_calibration_size(a)
+    if per == "episode" and need > MAX_EPISODES:
+        raise ValueError(f"false_alarm_rate={a:g} per episode needs {float(need):.3g} "
+                         f"calibration episodes, more than the {MAX_EPISODES} this "
+                         f"simulates; choose a larger rate")
     if episodes is None:
         episodes = need if per == "episode" else 20
-    episodes = check_int("episodes", episodes, minimum=1)
+    episodes = check_int("episodes", episodes, minimum=1, maximum=MAX_EPISODES)
     if per == "episode" and episodes < need:
         raise ValueError(f"episodes={episodes} is too few for a false_alarm_rate of {a:g} per "
                          f"episode: the conformal threshold needs at least {need}")
     check_episodes = episodes if check_episodes is None else check_int(
-        "check_episodes", check_episodes, minimum=0)
+        "check_episodes", check_episodes, minimum=0, maximum=MAX_EPISODES)
     out = os.path.join(os.fspath(run_dir), CALIBRATED_DIR)
     if os.path.lexists(out) and not overwrite:
         raise FileExistsError(f"{out!r} exists; pass overwrite (--overwrite) to replace it")

@@ -401,6 +401,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
     if not gate_tradeoff_thresholds or not all(0.0 < t < 1.0 for t in gate_tradeoff_thresholds):
         raise ValueError("gate_tradeoff_thresholds must be one or more values in (0, 1), got "
                          f"{list(gate_tradeoff_thresholds)}")
+    _check_gate_candidates(gate_candidates, gate_params, train_gate)
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     clock = _Clock()
     prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
@@ -412,6 +413,27 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                    gate_tradeoff_thresholds=gate_tradeoff_thresholds,
                    expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
                    clock=clock, log=log, mcap_episodes=mcap_episodes)
+
+
+def _check_gate_candidates(candidates: Optional[Mapping], gate_params: Optional[Mapping],
+                           train_gate: Optional[Callable]) -> None:
+    """Before anything runs: every candidate and fixed gate argument is a parameter of
+    ``train_gate`` (``decision_threshold`` aside), and each candidate lists values."""
+    import inspect
+
+    from ivadjax import moe
+
+    params = inspect.signature(train_gate or moe.train_gate).parameters
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    for what, names in (("gate_candidates", dict(candidates or {})),
+                        ("gate_params", dict(gate_params or {}))):
+        unknown = sorted(n for n in names if n not in params and n != "decision_threshold")
+        if unknown and not takes_any:
+            raise ValueError(f"{what} names {unknown}, which train_gate does not take")
+    for name, values in dict(candidates or {}).items():
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+            raise ValueError(f"gate_candidates[{name!r}] must be a non-empty list of values, "
+                             f"got {values!r}")
 
 
 def with_mesh(gate_params: Optional[Mapping], mesh) -> dict:
