@@ -103,6 +103,12 @@ def test_export_rejects_bad_arguments(cal, tmp_path):
                                tmp_path / "a.json", calibration=cal)
     with pytest.raises(ValueError, match="statistic 'bad'"):
         export.export_detector(cal.detector, tmp_path / "a.json", extra_stats={"bad": {"x": 1}})
+    # a NaN parameter would make every score NaN on the robot: refused, nothing written
+    det = cal.detector
+    nan_gmm = det.gmm.replace(means=det.gmm.means.at[0, 0].set(np.nan))
+    for fmt in ("json", "ros2", "npz"):
+        with pytest.raises(ValueError, match=r"holds 1 NaN value\(s\); refit it before export"):
+            export.export_detector(det.replace(gmm=nan_gmm), tmp_path / f"nan.{fmt}", format=fmt)
     assert not os.listdir(tmp_path)
 
 

@@ -248,7 +248,18 @@ def export_detector(detector: GMRDetector, path, *, format: str | None = None,
     return path
 
 
+def _check_no_nan(arrays) -> None:
+    """A NaN in a fitted parameter would make every score NaN on the robot (an infinite
+    threshold is allowed: it never alarms)."""
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        if np.issubdtype(a.dtype, np.floating) and np.isnan(a).any():
+            raise ValueError(f"the detector's {name!r} (shape {a.shape}) holds "
+                             f"{int(np.isnan(a).sum())} NaN value(s); refit it before export")
+
+
 def _write(fmt, path, manifest, parameters, arrays, node_name, overwrite, onnx_dir):
+    _check_no_nan(arrays)
     if fmt == "ros2":
         if not node_name or not str(node_name).replace("_", "").isalnum():
             raise ValueError(f"node_name must be a ROS 2 name (letters, digits, _), got {node_name!r}")
