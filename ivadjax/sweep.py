@@ -637,7 +637,8 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
 
     Every point's bindings are parsed before anything runs, so an unknown binding
     fails at once. Grids of :data:`VMAPPED` parameters only take the vmapped path
-    (``backend`` and ``workers`` unused); any other grid runs one process per point.
+    (``backend`` and ``workers`` unused, ``address`` and ``gpus_per_point``
+    refused); any other grid runs one process per point.
 
     Args:
         files: gin files (the experiment config first).
