@@ -31,7 +31,7 @@ from typing import Sequence
 
 import gin
 
-__all__ = ["parse", "experiments_dir", "experiment", "run_experiment", "train_gate",
+__all__ = ["parse", "check_config_files", "experiments_dir", "experiment", "run_experiment", "train_gate",
            "run_recording_experiment",
            "expert_fits", "operative_config", "bound_task", "bound_arguments",
            "prepare_experiment", "config_text"]
@@ -90,17 +90,22 @@ def _check_expert_bindings() -> None:
                              f"it takes {sorted(allowed - {'key', 'context', 'splits'})}")
 
 
+def check_config_files(files: Sequence[str]) -> None:
+    """Each gin config file exists and is a file (a ``ValueError`` naming it if not)."""
+    for f in files:
+        if os.path.isdir(f):
+            raise ValueError(f"gin config file {f!r} is a folder, not a file")
+        if not os.path.isfile(f):
+            raise ValueError(f"gin config file {f!r} does not exist")
+
+
 def parse(files: Sequence[str], bindings: Sequence[str]) -> None:
     """Parses gin files then bindings; errors become ``ValueError`` naming the problem.
 
     ``include`` lines resolve relative to the including file's folder and to
     ``experiments/``.
     """
-    for f in files:
-        if os.path.isdir(f):
-            raise ValueError(f"gin config file {f!r} is a folder, not a file")
-        if not os.path.isfile(f):
-            raise ValueError(f"gin config file {f!r} does not exist")
+    check_config_files(files)
     gin.clear_config()
     for d in {os.path.dirname(os.path.abspath(f)) for f in files}:
         gin.add_config_file_search_path(d)

@@ -664,9 +664,9 @@ def run_sweep(files: Sequence[str], grid: Mapping[str, Sequence], out_dir: str, 
     Returns:
         A :class:`SweepResult`; the table and plots are in ``out_dir``.
     """
-    for f in files:
-        if not os.path.isfile(f):
-            raise ValueError(f"gin config file {f!r} does not exist")
+    from ivadjax import _config
+
+    _config.check_config_files(files)
     files = [os.path.abspath(f) for f in files]
     if backend not in ("local", "ray"):
         raise ValueError(f"--backend must be 'local' or 'ray', got {backend!r}")
