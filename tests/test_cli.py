@@ -158,7 +158,11 @@ def test_broken_run_folders_and_outputs_are_refused(tmp_path, capsys):
     (run / "run.json").write_text('{"format": 1}')
     (run / "models").mkdir()
     assert main(["eval", str(run)]) == 2
-    assert "lacks an entry or has a malformed one (KeyError: 'experts')" in capsys.readouterr().err
+    assert "'task' must be a non-empty string, got None" in capsys.readouterr().err
+    (run / "run.json").write_text('{"experiment": "patrol", "task": "patrol"}')
+    assert main(["eval", str(run)]) == 2
+    assert "record of a 'patrol' study, which saves no detector" in capsys.readouterr().err
+    (run / "run.json").write_text('{"format": 1}')
     # an export never replaces the run it reads, even with --overwrite
     for out in (run, run / "models"):
         assert main(["export", str(run), "--format", "json", "--out", str(out),

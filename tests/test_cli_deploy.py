@@ -56,6 +56,33 @@ def test_calibrate_writes_the_calibrated_detector_into_the_run(run_dir, capsys):
     assert "needs 1e+300 calibration episodes, more than the 100000" in _err(capsys)
 
 
+@pytest.mark.parametrize("key,value,says", [
+    ("window", 0, "'window' must be an integer >= 1"),
+    ("window", "4", "'window' must be an integer >= 1"),
+    ("experts", "gmr", "'experts' must be a non-empty list"),
+    ("handset", ["gmm"], "'handset' must be a list of names among the experts ['gmr']"),
+    ("has_gate", "yes", "'has_gate' must be true or false"),
+    ("features", {"inputs": 3}, "'features' must be"),
+])
+def test_a_malformed_manifest_is_refused_by_eval_and_export(run_dir, tmp_path, capsys, key,
+                                                             value, says):
+    """Both commands read the run through ``load_run``: an export no longer writes a
+    detector that its runtime then refuses to load."""
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(run_dir, bad)
+    manifest = json.loads((bad / "run.json").read_text())
+    manifest[key] = value
+    (bad / "run.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    for argv in (["eval", str(bad), "--episodes", "1"],
+                 ["export", str(bad), "--format", "json", "--out", str(tmp_path / "d.json")]):
+        assert cli.main(argv) == 2
+        assert says in _err(capsys)
+    assert not (tmp_path / "d.json").exists()
+
+
 @pytest.mark.parametrize("fmt,name", [("ros2", "f.yaml"), ("json", "f.json"), ("npz", "f.npz")])
 def test_export_writes_every_format(run_dir, tmp_path, capsys, fmt, name):
     out = str(tmp_path / name)

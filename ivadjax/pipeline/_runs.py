@@ -173,7 +173,8 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
             manifest, with the weights named there).
 
     Raises:
-        ValueError: not a run folder, a newer format, or a missing part.
+        ValueError: not a run folder, a newer format, a malformed manifest entry
+            (named), or a missing part.
     """
     from ivadjax.pipeline._experts import Context
 
@@ -188,14 +189,50 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
     if not isinstance(manifest, dict):
         raise ValueError(f"{path!r} must hold a JSON object, got {type(manifest).__name__}")
     fmt = manifest.get("format")
+    if fmt is None and "experiment" in manifest:
+        raise ValueError(f"{path!r} is the record of a {manifest['experiment']!r} study, "
+                         "which saves no detector to load")
     if not isinstance(fmt, int) or fmt > RUN_FORMAT:
         raise ValueError(f"{path!r} has run format {fmt!r}; this ivadjax reads up to "
                          f"{RUN_FORMAT}")
+    _check_manifest(path, manifest)
     try:
         return _load_parts(run_dir, manifest, backbone)
     except (KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{path!r} lacks an entry or has a malformed one "
                          f"({type(err).__name__}: {err})") from None
+
+
+def _check_manifest(path: str, m: dict) -> None:
+    """Refuses a manifest whose entries would load into a detector that cannot run."""
+    def bad(key, want):
+        raise ValueError(f"{path!r}: {key!r} must be {want}, got {m.get(key)!r}")
+
+    def names(value):
+        return isinstance(value, list) and all(isinstance(v, str) and v for v in value)
+
+    if not isinstance(m.get("task"), str) or not m["task"]:
+        bad("task", "a non-empty string")
+    if not names(m.get("experts")) or not m["experts"]:
+        bad("experts", "a non-empty list of expert names")
+    if not names(m.get("gate_inputs")):
+        bad("gate_inputs", "a list of names")
+    if not names(m.get("handset", [])) or not set(m.get("handset", [])) <= set(m["experts"]):
+        bad("handset", f"a list of names among the experts {m['experts']}")
+    window = m.get("window")
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        bad("window", "an integer >= 1 (frames of the majority filter)")
+    if not isinstance(m.get("has_gate"), bool):
+        bad("has_gate", "true or false")
+    feats = m.get("features")
+    if (not isinstance(feats, dict) or not names(feats.get("inputs"))
+            or not isinstance(feats.get("modalities"), dict)
+            or not all(names(v) for v in feats["modalities"].values())):
+        bad("features", '{"inputs": [names], "modalities": {name: [names]}}')
+    bb = m.get("backbone")
+    if bb is not None and (not isinstance(bb, dict)
+                           or not {"name", "weights", "input_size"} <= set(bb)):
+        bad("backbone", 'null or {"name", "weights", "input_size"}')
 
 
 def _load_parts(run_dir: str, manifest: dict, backbone) -> Run:
