@@ -212,6 +212,20 @@ def test_topic_counts_equal_metadata_yaml(name):
     assert {t: i.message_count for t, i in io.mcap_topics(folder / f).items()} == ref
 
 
+def test_a_bag_named_by_its_metadata_file_and_a_malformed_file_list(tmp_path):
+    folder = _bag("cdr_test")
+    by_folder = io.mcap_topics(folder)
+    assert io.mcap_topics(folder / "metadata.yaml") == by_folder
+    bad = tmp_path / "bag"
+    bad.mkdir()
+    (bad / "cdr_test_0.mcap").write_bytes((folder / "cdr_test_0.mcap").read_bytes())
+    text = (folder / "metadata.yaml").read_text()
+    assert "    - cdr_test_0.mcap\n" in text
+    (bad / "metadata.yaml").write_text(text.replace("    - cdr_test_0.mcap\n", "    - 42\n"))
+    with pytest.raises(io.MCAPError, match="'relative_file_paths' must be a list of file names"):
+        io.mcap_topics(bad)
+
+
 def test_read_shared_cdr_bag_against_mcap_ros2_reader():
     from mcap_ros2.reader import read_ros2_messages
 

@@ -67,19 +67,27 @@ class TopicInfo(NamedTuple):
 def recording_files(path) -> list[Path]:
     """The ``.mcap`` files of a recording: the file itself, or a rosbag2 folder's files.
 
+    A folder's ``metadata.yaml`` given as the path stands for its folder.
+
     A folder's files are those listed by its ``metadata.yaml`` (``relative_file_paths``)
     when present, else every ``*.mcap`` in it, in name order.
     """
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"no such file or folder: {str(p)!r}")
-    if p.is_file():
+    if p.is_file() and p.name == "metadata.yaml":
+        p = p.parent  # a rosbag2 folder named by its metadata file
+    elif p.is_file():
         return [p]
     meta = p / "metadata.yaml"
     files: list[Path] = []
     if meta.is_file():
         info = _bag_info(meta)
-        files = [p / f for f in info.get("relative_file_paths") or []]
+        listed = info.get("relative_file_paths") or []
+        if not isinstance(listed, list) or not all(isinstance(f, str) and f for f in listed):
+            raise MCAPError(f"{meta}: 'relative_file_paths' must be a list of file names, "
+                            f"got {listed!r}")
+        files = [p / f for f in listed]
         missing = [str(f) for f in files if not f.is_file()]
         if missing:
             raise MCAPError(f"{meta}: lists file(s) that do not exist: {missing}")
