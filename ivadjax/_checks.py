@@ -9,6 +9,7 @@ the values are tracers, and only the shape checks apply there.
 
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import jax
@@ -30,6 +31,7 @@ __all__ = [
     "check_dims",
     "check_key",
     "check_episodes",
+    "check_file",
 ]
 
 try:  # the public location on the jax versions this runs on; the private one on newer ones
@@ -137,6 +139,19 @@ def check_finite(name: str, x) -> None:
         raise ValueError(
             f"{name} must be finite, found {int(bad.sum())} NaN/inf value(s), "
             f"first at index {where}")
+
+
+def check_file(what: str, path) -> str:
+    """Returns ``os.fspath(path)``; raises unless it names an existing file (not a folder).
+
+    ``what`` describes the file in the message (e.g. ``"weights file"``).
+    """
+    path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{what} {path!r} is a folder, not a file")
+    if not os.path.isfile(path):
+        raise ValueError(f"{what} {path!r} does not exist")
+    return path
 
 
 def check_positive_int(name: str, value, *, minimum: int = 1) -> int:

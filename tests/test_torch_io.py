@@ -224,6 +224,15 @@ def test_missing_file():
         load_safetensors("no/such/weights.safetensors")
 
 
+def test_a_folder_given_as_the_weights_file(tmp_path):
+    from ivadjax import models
+
+    for load in (load_state_dict, load_safetensors, load_torch,
+                 lambda p: models.get_backbone("resnet18", weights=p)):
+        with pytest.raises(ValueError, match="is a folder, not a file"):
+            load(tmp_path)
+
+
 def test_garbage_file(tmp_path):
     path = tmp_path / "garbage.pth"
     path.write_bytes(b"this is not a checkpoint at all" * 10)

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import check_choice, check_int, check_key, is_concrete
+from ivadjax._checks import check_choice, check_file, check_int, check_key, is_concrete
 
 from . import _features as F
 from ._layers import conv_bn_pairs, fold_batch_norm
@@ -306,9 +306,7 @@ def get_backbone(name: str, *, weights: Optional[str | os.PathLike] = None,
     elif isinstance(weights, str) and weights == "imagenet":
         source = bundled_weights_path(name)
     elif isinstance(weights, (str, os.PathLike)):
-        source = os.fspath(weights)
-        if not os.path.isfile(source):
-            raise ValueError(f"weights file {source!r} does not exist")
+        source = check_file("weights file", weights)
     else:
         raise ValueError(f"weights must be None, 'imagenet' or a file path, got {weights!r}")
     if source is not None:

@@ -16,6 +16,8 @@ from typing import Dict
 import ml_dtypes
 import numpy as np
 
+from ivadjax._checks import check_file
+
 __all__ = ["load_safetensors"]
 
 _ST_DTYPES: Dict[str, np.dtype] = {
@@ -37,9 +39,7 @@ def load_safetensors(path: str | os.PathLike) -> Dict[str, np.ndarray]:
     Raises:
         ValueError: the file is missing or malformed.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"weights file {path!r} does not exist")
+    path = check_file("weights file", path)
     with open(path, "rb") as fh:
         data = fh.read()
     if len(data) < 8:

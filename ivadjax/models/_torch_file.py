@@ -26,6 +26,8 @@ from typing import Any, Dict
 
 import numpy as np
 
+from ivadjax._checks import check_file
+
 from ._unpickler import RestrictedUnpickler, UnsafePickleError, _StorageType
 
 __all__ = ["load_torch"]
@@ -146,9 +148,7 @@ def load_torch(path: str | os.PathLike) -> Any:
         ValueError: the file is missing or malformed.
         UnsafePickleError: the pickle names a global outside the whitelist.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"weights file {path!r} does not exist")
+    path = check_file("weights file", path)
     try:
         obj = _load_torch_zip(path) if zipfile.is_zipfile(path) else _load_torch_legacy(path)
     except (UnsafePickleError, ValueError):

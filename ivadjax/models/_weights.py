@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ivadjax._checks import check_file
+
 from ._layers import flatten_names, torch_to_flax, unflatten_names
 from ._registry import BACKBONES, BackboneSpec, spec_of
 from ._safetensors import load_safetensors
@@ -44,9 +46,7 @@ def load_state_dict(path: str | os.PathLike) -> Dict[str, np.ndarray]:
         ValueError: missing or malformed file, or no tensors in it.
         UnsafePickleError: the pickle names a global outside the whitelist.
     """
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ValueError(f"weights file {path!r} does not exist")
+    path = check_file("weights file", path)
     with open(path, "rb") as fh:
         head = fh.read(16)
     is_safetensors = path.endswith(".safetensors") or (

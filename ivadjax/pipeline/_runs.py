@@ -176,8 +176,6 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
         ValueError: not a run folder, a newer format, a malformed manifest entry
             (named), or a missing part.
     """
-    from ivadjax.pipeline._experts import Context
-
     path = os.path.join(run_dir, "run.json")
     if not os.path.isfile(path):
         raise ValueError(f"{run_dir!r} is not a run folder (no run.json)")
