@@ -244,6 +244,9 @@ def _cmd_eval(args) -> int:
         if not args.root:
             raise ValueError("eval folder needs the folder: ivadjax eval folder ROOT --out DIR")
         return _cmd_eval_folder(args)
+    if args.root is not None:
+        raise ValueError(f"eval RUN takes one folder; {args.root!r} is extra (a second folder "
+                         "goes with 'eval folder ROOT')")
     return _cmd_eval_run(args)
 
 
@@ -259,6 +262,10 @@ def _cmd_eval_run(args) -> int:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     out = args.out or os.path.join(args.target, f"eval-seed{args.seed}")
     _check_out_folder(out, args.overwrite)
+    if run.manifest["task"] not in sim.task_names():
+        raise ValueError(f"eval RUN scores new simulated episodes, and the run's task "
+                         f"{run.manifest['task']!r} is not a simulated task "
+                         f"({list(sim.task_names())})")
     task = sim.make_task(run.manifest["task"])
     needs_frames = any(pipeline.get_expert(n).needs_frames for n in run.experts)
     episodes = pipeline.simulate_splits(task, jax.random.key(args.seed),

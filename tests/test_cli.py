@@ -104,6 +104,8 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["train", "experiments"], "gin config file 'experiments' is a folder, not a file"),
     (["train", "experiments/moe/quick.gin", "--gin-param", "run_experiment.task = 'juggle'"],
      "task must be one of"),
+    (["train", "experiments/moe/quick.gin", "--gin-param", "run_experiment.sizes = 'abc'"],
+     "sizes must map split names to episode counts, got 'abc'"),
     (["demo", "--seed", "99999999999999999999"], "--seed: must be in [0, 2**32)"),
     (["demo", "--compile-cache", "README.md"],
      "--compile-cache must be a folder, got the file 'README.md'"),

@@ -63,6 +63,7 @@ def test_calibrate_writes_the_calibrated_detector_into_the_run(run_dir, capsys):
     ("handset", ["gmm"], "'handset' must be a list of names among the experts ['gmr']"),
     ("has_gate", "yes", "'has_gate' must be true or false"),
     ("features", {"inputs": 3}, "'features' must be"),
+    ("windows", {"gate": -2}, "'windows' must be a mapping of method names to integers"),
 ])
 def test_a_malformed_manifest_is_refused_by_eval_and_export(run_dir, tmp_path, capsys, key,
                                                              value, says):
@@ -81,6 +82,25 @@ def test_a_malformed_manifest_is_refused_by_eval_and_export(run_dir, tmp_path, c
         assert cli.main(argv) == 2
         assert says in _err(capsys)
     assert not (tmp_path / "d.json").exists()
+
+
+def test_eval_of_a_run_refuses_an_extra_folder_and_a_task_it_cannot_simulate(run_dir, tmp_path,
+                                                                             capsys):
+    import shutil
+
+    capsys.readouterr()
+    assert cli.main(["eval", run_dir, str(tmp_path)]) == 2
+    assert "eval RUN takes one folder" in _err(capsys)
+    rec = tmp_path / "recorded"
+    shutil.copytree(run_dir, rec)
+    manifest = json.loads((rec / "run.json").read_text())
+    manifest["task"] = "voraus"  # a run fitted on recordings names its source
+    (rec / "run.json").write_text(json.dumps(manifest))
+    assert cli.main(["eval", str(rec), "--episodes", "1"]) == 2
+    assert "the run's task 'voraus' is not a simulated task" in _err(capsys)
+    # the export of that run needs no simulator
+    assert cli.main(["export", str(rec), "--format", "json", "--out",
+                     str(tmp_path / "d.json")]) == 0
 
 
 @pytest.mark.parametrize("fmt,name", [("ros2", "f.yaml"), ("json", "f.json"), ("npz", "f.npz")])

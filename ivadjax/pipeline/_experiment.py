@@ -247,6 +247,8 @@ def _plan(task, seed, sizes, experts, window, holdout, task_overrides, devices=N
         from ivadjax._mesh import make_mesh
 
         mesh = make_mesh(devices)  # before anything runs: a clear error if too many
+    if sizes is not None and not isinstance(sizes, Mapping):
+        raise ValueError(f"sizes must map split names to episode counts, got {sizes!r}")
     sizes = {**DEFAULT_SIZES, **dict(sizes or {})}
     unknown = sorted(set(sizes) - set(SPLITS))
     if unknown:

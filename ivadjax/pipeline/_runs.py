@@ -220,6 +220,10 @@ def _check_manifest(path: str, m: dict) -> None:
     window = m.get("window")
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         bad("window", "an integer >= 1 (frames of the majority filter)")
+    windows = m.get("windows", {})
+    if not isinstance(windows, dict) or not all(
+            isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in windows.values()):
+        bad("windows", "a mapping of method names to integers >= 1")
     if not isinstance(m.get("has_gate"), bool):
         bad("has_gate", "true or false")
     feats = m.get("features")
