@@ -230,11 +230,9 @@ def _listing(folder: str) -> str:
 
 def _check_out_folder(out: str, overwrite: bool) -> None:
     """An output folder that exists must be empty unless ``--overwrite``."""
-    if os.path.lexists(out) and not os.path.isdir(out):
-        raise ValueError(f"--out {out!r} is a file, not a folder")
-    if os.path.isdir(out) and os.listdir(out) and not overwrite:
-        raise ValueError(f"{out!r} exists and is not empty; choose another --out or pass "
-                         "--overwrite")
+    from ivadjax.pipeline._runs import check_out_dir
+
+    check_out_dir(out, overwrite, name="--out")
 
 
 def _cmd_eval(args) -> int:

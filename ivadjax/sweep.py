@@ -610,13 +610,9 @@ def _run_processes(files, bindings, points, out_dir, backend, workers, log,
 
 
 def _check_out(out_dir: str, overwrite: bool) -> str:
-    out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise ValueError(f"--out {out_dir!r} is a file, not a folder")
-    if os.path.isdir(out_dir) and os.listdir(out_dir) and not overwrite:
-        raise ValueError(f"--out {out_dir!r} exists and is not empty; choose another "
-                         "folder or pass --overwrite to replace it")
-    return out_dir
+    from ivadjax.pipeline._runs import check_out_dir
+
+    return check_out_dir(out_dir, overwrite, name="--out")
 
 
 def _prepare_out(out_dir: str, overwrite: bool) -> str:

@@ -243,6 +243,10 @@ def test_run_folder_is_not_overwritten(tiny_run):
     out, _ = tiny_run
     with pytest.raises(ValueError, match="exists and is not empty"):
         P.run_experiment(out, task="box_grasp", sizes=SIZES, experts=("gmr",))
+    # a file in the way is named as a file, before any episode is simulated
+    with pytest.raises(ValueError, match="is a file, not a folder"):
+        P.run_experiment(os.path.join(out, "run.json"), task="box_grasp", sizes=SIZES,
+                         experts=("gmr",), overwrite=True)
 
 
 def test_loaded_run_scores_new_episodes_identically(tiny_run):

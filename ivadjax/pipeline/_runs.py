@@ -32,7 +32,7 @@ import numpy as np
 from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
 
 __all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "run_dir_taken",
-           "prepare_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
+           "check_out_dir", "prepare_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
 
 RUN_FORMAT = 1
 
@@ -84,17 +84,34 @@ def run_dir_taken(out_dir: str) -> bool:
     return os.path.exists(out_dir) and bool(os.listdir(out_dir))
 
 
+def check_out_dir(out_dir: str, overwrite: bool, *, name: str = "out_dir") -> str:
+    """Returns ``os.path.abspath(out_dir)``; raises if writing there would lose something.
+
+    The one check of every output folder (runs, sweeps, evaluations): ``out_dir`` must not
+    be a file, and an existing folder must be empty unless ``overwrite``.
+
+    Raises:
+        ValueError: naming ``name`` (e.g. ``--out``) and the folder.
+    """
+    if not isinstance(out_dir, (str, os.PathLike)) or not os.fspath(out_dir):
+        raise ValueError(f"{name} must be a folder path, got {out_dir!r}")
+    out_dir = os.path.abspath(out_dir)
+    if os.path.lexists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"{name} {out_dir!r} is a file, not a folder")
+    if run_dir_taken(out_dir) and not overwrite:
+        raise ValueError(f"{name} {out_dir!r} exists and is not empty; choose another folder "
+                         "or pass overwrite (--overwrite) to replace it")
+    return out_dir
+
+
 def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
     """A fresh temporary folder beside ``out_dir`` to write a run into.
 
     Raises:
-        ValueError: ``out_dir`` exists and is not empty (:func:`run_dir_taken`), and
-            ``overwrite`` is False.
+        ValueError: ``out_dir`` is a file, or exists and is not empty and ``overwrite``
+            is False (:func:`check_out_dir`).
     """
-    out_dir = os.path.abspath(out_dir)
-    if run_dir_taken(out_dir) and not overwrite:
-        raise ValueError(f"out_dir {out_dir!r} exists and is not empty; choose another folder "
-                         "or pass overwrite (--overwrite) to replace it")
+    out_dir = check_out_dir(out_dir, overwrite)
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
     return tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(out_dir)}.tmp-")
