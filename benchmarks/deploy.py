@@ -20,6 +20,11 @@ pieces one frame at a time (``gmm.skill_gmr_detect_all`` on one frame,
 ``pipeline.score_run`` on a whole episode, divided by its frames.
 
     python benchmarks/deploy.py --fused runs/box_grasp
+    python benchmarks/deploy.py --fused tiny    # the slow test's tiny run, built first
+
+``--fused tiny`` builds, in a temporary folder, the small three-expert run that
+``tests/test_deploy_fused.py`` exports (its ``visual_run``: MobileNetV2 with random
+weights at 64x64, GMR, visual k-NN and stage classifier on a few box-grasp episodes).
 """
 
 from __future__ import annotations
@@ -133,8 +138,18 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--fused", default=None, metavar="RUN",
-                    help="time a run's fused detector instead")
+                    help="time a run's fused detector instead ('tiny': the slow test's run)")
     args = ap.parse_args()
+    if args.fused == "tiny":
+        import sys
+
+        sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..",
+                                        "tests"))
+        from test_deploy_fused import VISUAL_RUN, quick_run
+
+        with tempfile.TemporaryDirectory() as tmp:
+            fused(quick_run(os.path.join(tmp, "tiny"), **VISUAL_RUN), args.repeats)
+        return
     if args.fused:
         fused(args.fused, args.repeats)
         return

@@ -7,6 +7,8 @@ Run from the repository root:
     python benchmarks/knn.py --torch-sweep   # exact search and two-stage scoring vs PyTorch,
                                              # banks of 10k .. 10M patches, on the default device
     python benchmarks/knn.py --breakdown     # where the two-stage time per image goes
+    python benchmarks/knn.py --memory --queries 16384 --bank 1000000
+                                             # the compiled search's temporaries (not run)
 
 Peers that are not importable (faiss on the GPU image, torch on a CPU machine) are
 skipped with a printed note. ``--json PATH`` writes the rows of the torch sweep.
@@ -411,6 +413,23 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
         print(f"{name:<40s}" + "".join(f"{col[i]:16.3f}" for col in cols))
 
 
+def compiled_memory(queries: int, bank: int, dim: int, k: int) -> None:
+    """Temporaries of the exact search's compiled program (lowered, never run), against
+    the size of the dense ``[Q, M]`` similarity matrix it never builds."""
+    from ivadjax.knn import _search
+
+    q = jax.ShapeDtypeStruct((queries, dim), jnp.float32)
+    x = jax.ShapeDtypeStruct((bank, dim), jnp.float32)
+    qc, mc = K.default_chunks(queries, bank, dim, platform=jax.default_backend())
+    stats = _search._knn_jit.lower(q, x, k=k, chunk_size=mc, query_chunk=qc).compile().memory_analysis()
+    if stats is None:
+        print("no memory analysis on this backend")
+        return
+    print(f"exact search {queries:,} x {bank:,} (C={dim}, k={k}, query_chunk {qc}, chunk_size {mc}): "
+          f"temporaries {stats.temp_size_in_bytes / 1e6:,.0f} MB; the dense matrix would be "
+          f"{4 * queries * bank / 1e9:,.1f} GB")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bank", type=int, default=39_200, help="bank rows for the search table")
@@ -438,6 +457,8 @@ def main(argv=None):
                     help="time the parts of the two-stage score of one image")
     ap.add_argument("--breakdown-images", type=str, default="1000,20000",
                     help="bank images for --breakdown")
+    ap.add_argument("--memory", action="store_true",
+                    help="print the compiled exact search's temporaries for --queries x --bank")
     args = ap.parse_args(argv)
 
     cores = os.cpu_count()
@@ -448,6 +469,9 @@ def main(argv=None):
         f"python {platform.python_version()}, {cores} cores, "
         f"faiss {faiss.__version__ + f' ({faiss.omp_get_max_threads()} threads)' if faiss is not None else 'not installed'}"
     )
+    if args.memory:
+        compiled_memory(args.queries, args.bank, args.dim, args.k)
+        return
     if args.breakdown:
         images = [int(s) for s in args.breakdown_images.split(",")]
         two_stage_breakdown(args.dim, 196, args.k, args.top_images, max(args.repeats, 20), images)

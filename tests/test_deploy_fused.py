@@ -105,11 +105,14 @@ def test_the_runtime_never_imports_jax(gmr_run, tmp_path):
     assert out.stdout.strip() == "ok"
 
 
+#: The three-expert run the slow tests export (``benchmarks/deploy.py --fused tiny`` too).
+VISUAL_RUN = dict(experts=("gmr", "visual_knn", "stage_classifier"),
+                  sizes={"demos": 3, "calibration": 2, "stage_train": 4, "gate_train": 4})
+
+
 @pytest.fixture(scope="module")
 def visual_run(tmp_path_factory):
-    return quick_run(str(tmp_path_factory.mktemp("runs") / "vis"),
-                     experts=("gmr", "visual_knn", "stage_classifier"),
-                     sizes={"demos": 3, "calibration": 2, "stage_train": 4, "gate_train": 4})
+    return quick_run(str(tmp_path_factory.mktemp("runs") / "vis"), **VISUAL_RUN)
 
 
 @pytest.mark.slow

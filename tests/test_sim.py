@@ -649,3 +649,35 @@ def test_plot_episode(box_eps, tmp_path):
         plot_episode(ep, 0, outputs=ExpertOutput(conf[:1], conf[:1], conf[:1], conf[:1]))
     with pytest.raises(ValueError, match="feature"):
         plot_episode(ep, 0, features=["torque"])
+
+
+# ---- tools/sim_facts.py (the figures docs/sim.md quotes) ---------------------------------
+
+
+def _sim_facts():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "sim_facts.py"
+    spec = importlib.util.spec_from_file_location("sim_facts", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_sim_facts_tool_audits_labels_and_onsets(box_task, box_eps):
+    facts = _sim_facts()
+    rows = {r[0]: r[1:] for r in facts.label_audit(box_eps)}
+    assert list(rows) == list(BOX_KINDS[1:])
+    for kind, (n, labelled, early, to_end) in rows.items():
+        assert n == 2 and labelled == 2 and early == 0, (kind, rows[kind])
+    # the persistent kinds stay labelled to the last frame, the transient ones end
+    assert rows["missed_box"][3] == rows["locked_slide"][3] == 2
+    assert rows["push_free"][3] == 0
+    # the phase spread of the docs' table, above the documented floor; none for a kind
+    # present from frame 0
+    std, distinct = facts.onset_phase_spread(box_task, "locked_slide", 16)
+    assert std > MIN_ONSET_PHASE_STD and distinct > 8
+    assert facts.onset_phase_spread(box_task, "missed_box", 4)[1] == 1
+    with pytest.raises(SystemExit):
+        facts.main(["onsets", "--episodes", "0"])
