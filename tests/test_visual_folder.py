@@ -109,6 +109,22 @@ def test_unlabelled_test_images_are_scored_but_not_counted(mvtec_folder, tmp_pat
     assert m["num_test"] == 9 and m["num_anomalous"] == 4
     assert m["image_auroc"] == 1.0 and m["per_defect_image_auroc"] == {"scratch": 1.0}
     assert "loose.png" in (tmp_path / "out" / "scores.csv").read_text()
+    assert "pixel_metrics" not in m and "pixel_auroc" in m
+
+
+def test_missing_masks_are_reported_instead_of_silently_dropping_pixel_metrics(mvtec_folder,
+                                                                              tmp_path):
+    import shutil
+
+    root = tmp_path / "category"
+    shutil.copytree(mvtec_folder, root)
+    masks = sorted((root / "ground_truth").rglob("*.png"))
+    masks[0].unlink()
+    m = ev.evaluate_image_folder(root, tmp_path / "out", backbone=PooledColour(), k=3,
+                                 top_images=4, image_size=SIZE, overlays=False, progress=False)
+    assert "pixel_auroc" not in m and "aupro" not in m
+    assert m["pixel_metrics"].startswith(
+        f"not computed: {len(masks) - 1} of the {m['num_anomalous']} anomalous test images")
 
 
 def test_evaluate_image_folder_with_registry_backbone(mvtec_folder, tmp_path):

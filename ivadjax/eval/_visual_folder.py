@@ -107,8 +107,8 @@ def evaluate_image_folder(
         dict with ``num_train``, ``num_test``, ``num_anomalous``, ``image_auroc``,
         ``image_ap`` and ``f1_optimal`` (threshold, f1, precision, recall) when
         both classes are present, ``per_defect_image_auroc``, ``pixel_auroc`` and
-        ``aupro`` (FPR up to 0.3) when every anomalous image has a mask, and the
-        settings used.
+        ``aupro`` (FPR up to 0.3) when every anomalous image has a mask (else
+        ``pixel_metrics`` says how many have one), and the settings used.
     """
     import jax
     from tqdm.auto import tqdm
@@ -191,6 +191,11 @@ def evaluate_image_folder(
         lm = maps[labelled]
         metrics["pixel_auroc"] = M.pixel_roc_auc(lm, masks)
         metrics["aupro"] = M.aupro(lm, masks, max_fpr=0.3)
+    elif labels.any():
+        with_mask = sum(t.mask_path is not None for t in layout.test if t.label)
+        metrics["pixel_metrics"] = (f"not computed: {with_mask} of the {int(labels.sum())} "
+                                    "anomalous test images have a ground_truth mask; "
+                                    "pixel_auroc and aupro need one for each")
 
     with open(os.path.join(out_dir, "scores.csv"), "w") as f:
         f.write("path,defect,label,score\n")
