@@ -211,11 +211,7 @@ def load_run(run_dir: str, *, backbone=None) -> Run:
         raise ValueError(f"{path!r} has run format {fmt!r}; this ivadjax reads up to "
                          f"{RUN_FORMAT}")
     _check_manifest(path, manifest)
-    try:
-        return _load_parts(run_dir, manifest, backbone)
-    except (KeyError, TypeError, AttributeError) as err:
-        raise ValueError(f"{path!r} lacks an entry or has a malformed one "
-                         f"({type(err).__name__}: {err})") from None
+    return _load_parts(run_dir, manifest, backbone)
 
 
 def _check_manifest(path: str, m: dict) -> None:
