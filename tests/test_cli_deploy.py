@@ -64,6 +64,8 @@ def test_calibrate_writes_the_calibrated_detector_into_the_run(run_dir, capsys):
     ("has_gate", "yes", "'has_gate' must be true or false"),
     ("features", {"inputs": 3}, "'features' must be"),
     ("windows", {"gate": -2}, "'windows' must be a mapping of method names to integers"),
+    ("gate_inputs", ["gmr_distance", "gmr_force"], "differ from the saved gate's inputs "
+     "['gmr_force', 'gmr_distance']"),
 ])
 def test_a_malformed_manifest_is_refused_by_eval_and_export(run_dir, tmp_path, capsys, key,
                                                              value, says):

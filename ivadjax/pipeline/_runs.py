@@ -260,6 +260,9 @@ def _load_parts(run_dir: str, manifest: dict, backbone) -> Run:
             raise ValueError(f"run {run_dir!r} lacks the fitted expert {name!r} ({p})")
         experts[name] = load_tree(p)
     gate = load_tree(os.path.join(run_dir, "models", "gate.npz")) if manifest["has_gate"] else None
+    if gate is not None and list(gate.expert_names) != list(manifest["gate_inputs"]):
+        raise ValueError(f"run {run_dir!r}: run.json's gate_inputs {manifest['gate_inputs']} "
+                         f"differ from the saved gate's inputs {list(gate.expert_names)}")
     handset = {n: load_tree(os.path.join(run_dir, "models", "handset", f"{n}.npz"))
                for n in manifest.get("handset", [])}
     bb = manifest.get("backbone")
