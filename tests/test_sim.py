@@ -457,11 +457,7 @@ def _planned_timing(task, kind: str, n: int = 64, seed: int = 0):
     planner alone (no physics)."""
     from ivadjax.sim import _rollout
 
-    keys = _rollout._stack_keys(jax.random.PRNGKey(seed), n)
-    an_keys = _rollout._stack_keys(jax.random.PRNGKey(seed + 1), n)
-    kinds = jnp.full(n, task.anomaly_names.index(kind), jnp.int32)
-    _, (onset, frames) = _rollout._plan_fn(task)(keys, an_keys, kinds, jnp.ones(n, bool))
-    return np.asarray(onset), np.asarray(frames)
+    return _rollout._planned_timing(task, kind, n, seed)
 
 
 def test_skill_durations_vary_within_documented_range(box_task, box_eps):

@@ -36,7 +36,6 @@ except ImportError:  # running from a checkout without installing
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -48,11 +47,7 @@ def onset_phase_spread(task, kind: str, n: int, seed: int = 0):
     episodes of ``kind`` (the planner of ``sim.rollout``, without physics)."""
     from ivadjax.sim import _rollout
 
-    keys = _rollout._stack_keys(jax.random.PRNGKey(seed), n)
-    an_keys = _rollout._stack_keys(jax.random.PRNGKey(seed + 1), n)
-    kinds = jnp.full(n, task.anomaly_names.index(kind), jnp.int32)
-    _, (onset, frames) = _rollout._plan_fn(task)(keys, an_keys, kinds, jnp.ones(n, bool))
-    onset, frames = np.asarray(onset), np.asarray(frames)
+    onset, frames = _rollout._planned_timing(task, kind, n, seed)
     phase, _ = sim.phase_and_skill(task, frames)
     return float(phase[np.arange(n), onset].std()), int(np.unique(onset).size)
 

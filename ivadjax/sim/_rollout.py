@@ -97,6 +97,17 @@ def _plan_fn(task: Task):
     return jax.jit(jax.vmap(one))
 
 
+def _planned_timing(task: Task, kind: str, n: int, seed: int = 0):
+    """Onsets ``[n]`` and skill frames ``[n, S]`` of ``n`` episodes of one anomaly kind,
+    from the planner alone (no physics); episode ``i`` draws from ``fold_in(key, i)`` of
+    ``PRNGKey(seed)`` (its timing) and ``PRNGKey(seed + 1)`` (its anomaly)."""
+    keys = _stack_keys(jax.random.PRNGKey(seed), n)
+    an_keys = _stack_keys(jax.random.PRNGKey(seed + 1), n)
+    kinds = jnp.full(n, task.anomaly_names.index(kind), jnp.int32)
+    _, (onset, frames) = _plan_fn(task)(keys, an_keys, kinds, jnp.ones(n, bool))
+    return np.asarray(onset), np.asarray(frames)
+
+
 def _episode(task: Task, ep_key) -> dict:
     """One episode's randomisation, with its own skill frames (``"skill_frames"`` ``[S]``)."""
     ep = dict(task.spec.sample_episode(task, ep_key))
