@@ -31,6 +31,8 @@ from typing import Sequence
 
 import gin
 
+from ivadjax._checks import check_file
+
 __all__ = ["parse", "check_config_files", "experiments_dir", "experiment", "run_experiment", "train_gate",
            "run_recording_experiment",
            "expert_fits", "operative_config", "bound_task", "bound_arguments",
@@ -93,10 +95,7 @@ def _check_expert_bindings() -> None:
 def check_config_files(files: Sequence[str]) -> None:
     """Each gin config file exists and is a file (a ``ValueError`` naming it if not)."""
     for f in files:
-        if os.path.isdir(f):
-            raise ValueError(f"gin config file {f!r} is a folder, not a file")
-        if not os.path.isfile(f):
-            raise ValueError(f"gin config file {f!r} does not exist")
+        check_file("gin config file", f)
 
 
 def parse(files: Sequence[str], bindings: Sequence[str]) -> None:

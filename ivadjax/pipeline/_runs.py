@@ -222,6 +222,9 @@ def _check_manifest(path: str, m: dict) -> None:
     def names(value):
         return isinstance(value, list) and all(isinstance(v, str) and v for v in value)
 
+    def frames(value):
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
     if not isinstance(m.get("task"), str) or not m["task"]:
         bad("task", "a non-empty string")
     if not names(m.get("experts")) or not m["experts"]:
@@ -230,12 +233,10 @@ def _check_manifest(path: str, m: dict) -> None:
         bad("gate_inputs", "a list of names")
     if not names(m.get("handset", [])) or not set(m.get("handset", [])) <= set(m["experts"]):
         bad("handset", f"a list of names among the experts {m['experts']}")
-    window = m.get("window")
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+    if not frames(m.get("window")):
         bad("window", "an integer >= 1 (frames of the majority filter)")
     windows = m.get("windows", {})
-    if not isinstance(windows, dict) or not all(
-            isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in windows.values()):
+    if not isinstance(windows, dict) or not all(frames(w) for w in windows.values()):
         bad("windows", "a mapping of method names to integers >= 1")
     if not isinstance(m.get("has_gate"), bool):
         bad("has_gate", "true or false")
