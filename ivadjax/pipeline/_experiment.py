@@ -81,6 +81,16 @@ def _check_windows(windows: Sequence[int]) -> tuple:
     return tuple(check_int("window_candidates", w, minimum=1) for w in windows)
 
 
+def _decision_thresholds(values: Sequence) -> list:
+    """The candidate probability thresholds of the gate's decision, each in (0, 1)."""
+    thresholds = [float(t) for t in values]
+    for t in thresholds:
+        if not 0.0 < t < 1.0:
+            raise ValueError(f"gate_candidates['decision_threshold'] values must be in (0, 1), "
+                             f"got {t}")
+    return thresholds
+
+
 def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, windows: Sequence[int],
                 gate_params: Mapping, candidates: Mapping[str, Sequence],
                 train_gate: Optional[Callable] = None):
@@ -108,11 +118,7 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, windows: Seq
         the chosen ``decision_threshold`` and ``window`` with the trained settings.
     """
     candidates = dict(candidates)
-    thresholds = [float(t) for t in candidates.pop("decision_threshold", [0.5])]
-    for t in thresholds:
-        if not 0.0 < t < 1.0:
-            raise ValueError(f"gate_candidates['decision_threshold'] values must be in (0, 1), "
-                             f"got {t}")
+    thresholds = _decision_thresholds(candidates.pop("decision_threshold", [0.5]))
     windows = _check_windows(windows)
     tried, gates = [], []
     for cand in _grid(candidates) or [{}]:
@@ -420,7 +426,8 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
 def _check_gate_candidates(candidates: Optional[Mapping], gate_params: Optional[Mapping],
                            train_gate: Optional[Callable]) -> None:
     """Before anything runs: every candidate and fixed gate argument is a parameter of
-    ``train_gate`` (``decision_threshold`` aside), and each candidate lists values."""
+    ``train_gate`` (``decision_threshold`` aside), each candidate lists values, and the
+    decision thresholds lie in (0, 1)."""
     import inspect
 
     from ivadjax import moe
@@ -436,6 +443,7 @@ def _check_gate_candidates(candidates: Optional[Mapping], gate_params: Optional[
         if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
             raise ValueError(f"gate_candidates[{name!r}] must be a non-empty list of values, "
                              f"got {values!r}")
+    _decision_thresholds(dict(candidates or {}).get("decision_threshold", ()))
 
 
 def with_mesh(gate_params: Optional[Mapping], mesh) -> dict:
