@@ -496,6 +496,24 @@ def test_folded_batch_norm_equals_the_network_as_loaded(name, pairs):
                                    rtol=1e-4, atol=1e-4)
 
 
+def test_extract_can_be_jitted_by_the_caller():
+    # The folded parameters are first computed inside the caller's trace here; they
+    # must be concrete values, not that trace's, or the second shape's retrace fails
+    # with a leaked tracer.
+    bb = _with_batch_norm_statistics(get_backbone("mobilenet_v2", input_size=32))
+    assert "_inference_params" not in bb.__dict__
+    ext = jax.jit(bb.extract)
+    images = _images(h=40, w=48)
+    p1, g1 = ext(images[:1])
+    p2, g2 = ext(images)  # another batch size: a retrace that reads the cache
+    assert not isinstance(jax.tree_util.tree_leaves(bb.inference_params)[0], jax.core.Tracer)
+    x = bb.preprocess(images)
+    p_ref, g_ref = jax.jit(bb.apply)(bb.params, x)
+    np.testing.assert_allclose(p2, p_ref, atol=1e-5)
+    np.testing.assert_allclose(g2, g_ref, atol=1e-5)
+    np.testing.assert_allclose(p1, p_ref[:1], atol=1e-5)
+
+
 def test_folded_network_matches_the_torch_reference():
     # The reference fixtures (torchvision outputs for seeded weights, with non-trivial
     # batch-norm statistics) against the folded parameters, at the reference tolerance.

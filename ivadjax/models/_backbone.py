@@ -135,10 +135,13 @@ class Backbone:
         if not is_concrete(*jax.tree_util.tree_leaves(self.params)):
             return self.params
         pairs = _bn_pairs(self.spec.name, self.input_size, self.module_kwargs)
-        net = fold_batch_norm(self.params["net"], pairs) if pairs else self.params["net"]
-        if self.compute_dtype != "float32":
-            dtype = jnp.dtype(self.compute_dtype)
-            net = jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(dtype), net)
+        # concrete parameters, but maybe inside a trace (jax.jit(backbone.extract)):
+        # fold eagerly, or the cache would keep that trace's values
+        with jax.ensure_compile_time_eval():
+            net = fold_batch_norm(self.params["net"], pairs) if pairs else self.params["net"]
+            if self.compute_dtype != "float32":
+                dtype = jnp.dtype(self.compute_dtype)
+                net = jax.tree_util.tree_map(lambda a: jnp.asarray(a).astype(dtype), net)
         out = {**self.params, "net": net}
         object.__setattr__(self, "_inference_params", out)  # a cache, not state: same values
         return out
