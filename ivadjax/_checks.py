@@ -131,8 +131,10 @@ def check_finite(name: str, x) -> None:
     if not is_concrete(x):
         return
     if isinstance(x, jax.Array):
-        if not jnp.issubdtype(x.dtype, jnp.inexact) or bool(_all_finite(x)):
-            return
+        # eager even inside a caller's trace (a closed-over concrete array)
+        with jax.ensure_compile_time_eval():
+            if not jnp.issubdtype(x.dtype, jnp.inexact) or bool(_all_finite(x)):
+                return
     bad = ~np.isfinite(np.asarray(x))
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])

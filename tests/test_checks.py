@@ -117,3 +117,61 @@ def test_check_episodes():
     bad = _episodes(frames=True).replace(frame_index=np.array([0]))
     with pytest.raises(ValueError, match=r"frame_index must have shape \[Tf\]"):
         C.check_episodes(bad, frames=True)
+
+
+def test_value_checks_run_eagerly_on_arrays_a_callers_jit_closes_over():
+    # A concrete jax array closed over by the caller's jit passes is_concrete, yet a
+    # jax op on it would be staged into that trace: the checks must reduce it eagerly
+    # (or on the host), and still refuse a bad value.
+    bad = jnp.array([1.0, jnp.nan])
+    with pytest.raises(ValueError, match="x must be finite"):
+        jax.jit(lambda s: C.check_finite("x", bad) or s)(1.0)
+    assert float(jax.jit(lambda s: (C.check_finite("x", bad[:1]), s * bad[0])[1])(2.0)) == 2.0
+
+
+def test_public_functions_under_a_callers_jit_equal_the_eager_calls():
+    from ivadjax import gmm, knn, moe
+    from ivadjax.moe._gate import Gate, _init_params
+    from ivadjax.moe._gate_net import CausalGateNet
+
+    rng = np.random.default_rng(0)
+    key = jax.random.PRNGKey(0)
+    x = jnp.asarray(rng.normal(size=(40, 2)), jnp.float32)
+    g = gmm.fit_gmm(x, 2, key=key)
+    np.testing.assert_allclose(jax.jit(lambda m: gmm.log_prob(m, x))(g), gmm.log_prob(g, x),
+                               rtol=1e-5)
+    made = jax.jit(lambda mu: gmm.make_gmm(g.weights, mu, g.covariances).means)(g.means)
+    np.testing.assert_allclose(made, g.means)
+    patches = jnp.asarray(rng.normal(size=(4, 9, 6)), jnp.float32)
+    glob = jnp.asarray(rng.normal(size=(4, 5)), jnp.float32)
+    bank = knn.build_bank(patches, glob)
+    got = jax.jit(lambda b: knn.score(b, patches[:2], glob[:2], k=2, top_images=2)[1])(bank)
+    np.testing.assert_allclose(got, knn.score(bank, patches[:2], glob[:2], k=2, top_images=2)[1],
+                               rtol=1e-5, atol=1e-6)
+    # integer skill arrays checked on the host, not in the trace
+    net = CausalGateNet(num_experts=2, hidden=8, kernel=3, layers=2)
+    gate = Gate(params=_init_params(key, net, 2, 1, 2, 2, 1.0), expert_names=("a", "b"),
+                num_skills=2, hidden=8, kernel=3, layers=2)
+    eps = jnp.asarray(rng.uniform(0, 2, (2, 6, 2)), jnp.float32)
+    phase = jnp.asarray(rng.uniform(size=(2, 6)), jnp.float32)
+    skill = jnp.asarray(rng.integers(0, 2, (2, 6)), jnp.int32)
+    np.testing.assert_allclose(jax.jit(lambda q: moe.gate_predict(q, eps, phase, skill).prob)(gate),
+                               moe.gate_predict(gate, eps, phase, skill).prob, rtol=1e-5)
+    too_high = skill + 1  # concrete, closed over: still checked
+    with pytest.raises(ValueError, match=r"skill values must be in \[0, 2\)"):
+        jax.jit(lambda q: moe.gate_predict(q, eps, phase, too_high).prob)(gate)
+    stage = moe.stage_classifier_init(key, 2, image_size=16, widths=(4, 4), embed_dim=4, hidden=8)
+    frames, sk = jnp.zeros((2, 16, 16, 3)), jnp.array([0, 1], jnp.int32)
+    loss = lambda m: moe.stage_classifier_apply(m, frames, sk).sum()  # noqa: E731
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6),
+                           jax.jit(jax.grad(loss))(stage), jax.grad(loss)(stage))
+    # the skill-wise GMR expert over episodes given to (or closed over by) a jit
+    t = 12
+    ep = Episodes(features=jnp.asarray(rng.normal(size=(2, t, 3)), jnp.float32),
+                  phase=jnp.zeros((2, t)), skill=jnp.asarray(np.tile(np.arange(t) >= 6, (2, 1)), jnp.int32),
+                  label=jnp.zeros((2, t), bool), anomaly=jnp.zeros((2,), jnp.int32),
+                  feature_names=("a", "b", "c"), skill_names=("s0", "s1"))
+    sg = gmm.fit_skill_gmr(ep, inputs=["a", "b"], modalities={"f": ["c"]}, num_components=2, key=key)
+    ref = gmm.skill_gmr_detect(sg, ep).eps
+    np.testing.assert_allclose(jax.jit(lambda e: gmm.skill_gmr_detect(sg, e).eps)(ep), ref, rtol=1e-5)
+    np.testing.assert_allclose(jax.jit(lambda m: gmm.skill_gmr_detect(m, ep).eps)(sg), ref, rtol=1e-5)

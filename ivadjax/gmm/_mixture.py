@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import as_float_array, check_choice, check_finite
+from ivadjax._checks import as_float_array, check_choice, check_finite, is_concrete
 
 __all__ = ["GMM", "make_gmm", "log_prob", "responsibilities", "bic", "COVARIANCE_TYPES"]
 
@@ -154,18 +154,19 @@ def make_gmm(weights, means, covariances, *, covariance_type: str = "full") -> G
     if covariances.shape != (k, d, d):
         raise ValueError(f"covariances must have shape ({k}, {d}, {d}), "
                          f"got {tuple(covariances.shape)}")
-    w = np.asarray(weights)
-    if (w < 0).any() or w.sum() <= 0:
-        raise ValueError(f"weights must be non-negative with a positive sum, got {w}")
-    c = np.asarray(covariances, dtype=np.float64)
-    if not np.allclose(c, np.swapaxes(c, -1, -2), rtol=1e-5, atol=1e-8):
-        raise ValueError("covariances must be symmetric")
-    if covariance_type == "diag":
-        off = c - np.einsum("kd,de->kde", np.diagonal(c, axis1=1, axis2=2), np.eye(d))
-        if np.abs(off).max() > 0:
-            raise ValueError("covariances must be diagonal for covariance_type='diag'")
-    if (np.linalg.eigvalsh(c) <= 0).any():
-        raise ValueError("covariances must be positive definite")
+    if is_concrete(weights, covariances):  # value checks on concrete arrays only
+        w = np.asarray(weights)
+        if (w < 0).any() or w.sum() <= 0:
+            raise ValueError(f"weights must be non-negative with a positive sum, got {w}")
+        c = np.asarray(covariances, dtype=np.float64)
+        if not np.allclose(c, np.swapaxes(c, -1, -2), rtol=1e-5, atol=1e-8):
+            raise ValueError("covariances must be symmetric")
+        if covariance_type == "diag":
+            off = c - np.einsum("kd,de->kde", np.diagonal(c, axis1=1, axis2=2), np.eye(d))
+            if np.abs(off).max() > 0:
+                raise ValueError("covariances must be diagonal for covariance_type='diag'")
+        if (np.linalg.eigvalsh(c) <= 0).any():
+            raise ValueError("covariances must be positive definite")
     dtype = means.dtype
     prec = precision_cholesky(covariances.astype(dtype))
     check_finite("covariances (their Cholesky factors)", prec)

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ivadjax._checks import is_concrete
 from ivadjax._types import Episodes, ExpertOutput
 from ivadjax.gmm._gmr import _condition
 from ivadjax.gmm._detector import (GMRDetector, _detect_modalities, _fuse_modalities,
@@ -142,7 +143,7 @@ def _flat_inputs(model: SkillGMR, episodes: Episodes):
                          f"got shape {tuple(feats.shape)}")
     finite, x_in, x_out, skill = _flatten(feats, jnp.asarray(episodes.skill),
                                           tuple(model.input_index), tuple(model.output_index))
-    if not bool(finite):
+    if is_concrete(finite) and not bool(finite):  # a tracer under the caller's jit
         raise ValueError("episodes.features must be finite")
     return x_in, x_out, skill, feats.shape[:2]
 

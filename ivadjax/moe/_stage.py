@@ -88,7 +88,7 @@ def _check(frames, skill, num_skills=None):
     if not jnp.issubdtype(skill.dtype, jnp.integer):
         raise ValueError(f"skill must be integer skill indices, got dtype {skill.dtype}")
     if num_skills is not None and is_concrete(skill) and skill.size:
-        lo, hi = int(skill.min()), int(skill.max())
+        lo, hi = int(np.min(np.asarray(skill))), int(np.max(np.asarray(skill)))  # on the host
         if lo < 0 or hi >= num_skills:
             raise ValueError(f"skill indices must be in [0, {num_skills}), got range [{lo}, {hi}]")
 
