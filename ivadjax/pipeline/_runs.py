@@ -288,7 +288,7 @@ def score_run(run: Run, episodes) -> dict:
     Returns:
         ``{"scores": {expert: ExpertScores}, "gate": GateOutput or None,
         "outputs": {...}, "preds": {method: [B, T] raw decisions}}`` with the methods
-        of :func:`ivadjax.pipeline.method_preds`.
+        of ``method_preds`` (``ivadjax/pipeline/_fuse.py``).
     """
     from ivadjax.pipeline._fuse import method_preds, rescore_experts, score_experts
 
