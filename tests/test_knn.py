@@ -422,3 +422,20 @@ def test_numpy_integers_are_accepted():
     np.testing.assert_allclose(np.asarray(s), ref_s, atol=2e-5)
     sel = K.greedy_coreset(jnp.asarray(_X), np.int64(3), key=jax.random.key(0))
     assert sel.shape == (3,) and len(set(np.asarray(sel).tolist())) == 3
+
+
+def test_float16_features_of_ordinary_size_search_like_float32():
+    # 768 values of about 10: the sum of squares (about 77k) overflows float16, which
+    # made every finite row "NaN or inf" (and, traced, a zero vector).
+    from ivadjax.knn import knn
+    from ivadjax.knn._search import knn_numpy
+
+    rng = np.random.default_rng(0)
+    q = (rng.normal(size=(4, 768)) * 10).astype(np.float16)
+    k = (rng.normal(size=(16, 768)) * 10).astype(np.float16)
+    sims, idx = knn(q, k, 3)
+    ref_s, ref_i = knn_numpy(q, k, 3)
+    np.testing.assert_allclose(np.asarray(sims, np.float32), ref_s, atol=2e-3)
+    assert (np.asarray(idx) == ref_i).mean() > 0.9  # float16 may swap near-ties
+    with pytest.raises(ValueError, match="NaN or inf"):
+        knn(np.where(np.arange(768) == 5, np.float16(np.inf), q), k, 3)

@@ -47,9 +47,16 @@ EXACT = lax.Precision.HIGHEST
 
 
 def _inv_norm(x: jax.Array) -> jax.Array:
-    """``1 / ||x||`` over the last axis, in the input's precision; 0 for zero rows."""
-    sq = jnp.sum(x * x, axis=-1)
-    return jnp.where(sq > _EPS * _EPS, lax.rsqrt(jnp.maximum(sq, _EPS * _EPS)), 0.0)
+    """``1 / ||x||`` over the last axis, in the input's dtype; 0 for zero rows.
+
+    The squares are summed in at least float32: in float16 a row of 768 values of
+    about 10 already overflows (65504), which would make it a zero vector.
+    """
+    acc = jnp.promote_types(x.dtype, jnp.float32)
+    xa = x.astype(acc)
+    sq = jnp.sum(xa * xa, axis=-1)
+    inv = jnp.where(sq > _EPS * _EPS, lax.rsqrt(jnp.maximum(sq, _EPS * _EPS)), 0.0)
+    return inv.astype(x.dtype)
 
 
 def l2_normalize(x: jax.Array) -> jax.Array:
@@ -282,10 +289,9 @@ def knn_core(
 @functools.partial(jax.jit, static_argnames=("k", "chunk_size", "query_chunk"))
 def _knn_jit(queries, keys, *, k, chunk_size, query_chunk):
     sims, idx = knn_core(queries, keys, k, chunk_size=chunk_size, query_chunk=query_chunk)
-    # Non-finite inputs give non-finite norms; one flag, checked on the host.
-    finite = jnp.all(jnp.isfinite(jnp.sum(queries * queries, axis=1))) & jnp.all(
-        jnp.isfinite(jnp.sum(keys * keys, axis=1))
-    )
+    # One flag, checked on the host (element-wise: a sum of squares would overflow
+    # for large finite values, in float16 already at ordinary feature sizes).
+    finite = jnp.all(jnp.isfinite(queries)) & jnp.all(jnp.isfinite(keys))
     return sims, idx, finite
 
 
