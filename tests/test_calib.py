@@ -294,3 +294,25 @@ def test_calibrate_skill_gmr_keeps_false_alarm_rate():
     bad = _skill_episodes(rng, 15).replace(anomaly=np.ones(15, np.int32))
     with pytest.raises(ValueError, match="normal"):
         calib.calibrate_skill_gmr(model, bad, a)
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: calib.false_alarm_rate([1.0, 2.0], float("nan")), "threshold must be a number"),
+    (lambda: calib.false_alarm_rate([1.0, 2.0], np.array([1.0, 2.0])), "threshold must be a number"),
+    (lambda: calib.false_alarm_rate([], 1.0), "normal_scores must hold at least one"),
+    (lambda: calib.expected_calibration_error([5.0, 0.9], [0, 1]), r"conf must be finite and within"),
+    (lambda: calib.expected_calibration_error([np.nan, 0.9], [0, 1]), r"conf must be finite"),
+    (lambda: calib.expected_calibration_error([], []), "conf must hold at least one"),
+    (lambda: calib.fit_confidence_slope([0.5, 1.5], [0, 1], weights=[0.0, 0.0]), "weights must be non-negative"),
+    (lambda: calib.fit_confidence_slope([0.5, 1.5], [0, 1], weights=[1.0, -1.0]), "weights must be non-negative"),
+    (lambda: calib.fit_confidence_slope([], []), "eps must hold at least one"),
+    (lambda: calib.fit_temperature(np.zeros((0, 2)), np.zeros(0, int)), r"logits must be \[N, E\]"),
+])
+def test_calibration_helpers_refuse_degenerate_inputs(call, match):
+    # before: NaN thresholds counted no alarm, an ECE above 1, a NaN slope, numpy errors
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_an_infinite_threshold_never_alarms():
+    assert calib.false_alarm_rate([1.0, 2.0, 3.0], float("inf"))["rate"] == 0.0

@@ -75,10 +75,15 @@ def fit_confidence_slope(eps, labels, *, init: float = 1.0, weights=None) -> flo
         The fitted slope, a float >= 0.
     """
     eps = as_float_array("eps", eps, rank=1)
+    if eps.shape[0] == 0:
+        raise ValueError("eps must hold at least one frame, got none")
     y = jnp.asarray(_labels("labels", labels, eps.shape[0]), eps.dtype)
     w = jnp.ones_like(eps) if weights is None else as_float_array("weights", weights, rank=1)
     if w.shape != eps.shape:
         raise ValueError(f"weights must have shape {tuple(eps.shape)}, got {tuple(w.shape)}")
+    wn = np.asarray(w)
+    if (wn < 0).any() or not wn.sum() > 0:
+        raise ValueError("weights must be non-negative with a positive sum")
     init = check_range("init", init)
     alpha, _ = _fit_slope(eps, y, w.astype(eps.dtype), jnp.asarray(init, eps.dtype))
     return max(float(alpha), 0.0)
@@ -116,6 +121,8 @@ def fit_temperature(logits, labels, *, init: float = 1.0) -> float:
         ``T`` as a float.
     """
     logits = as_float_array("logits", logits, rank=2)
+    if logits.shape[0] == 0 or logits.shape[1] == 0:
+        raise ValueError(f"logits must be [N, E] with N, E >= 1, got shape {tuple(logits.shape)}")
     labels = np.asarray(labels)
     if labels.shape != (logits.shape[0],) or not np.issubdtype(labels.dtype, np.integer):
         raise ValueError(f"labels must be integers of shape ({logits.shape[0]},), got "
@@ -149,8 +156,14 @@ def reliability_bins(conf, correct, num_bins: int = 10, *, low: float = 0.0,
         raise ValueError(f"conf and correct must have the same shape, got {conf.shape} and "
                          f"{correct.shape}")
     num_bins = check_int("num_bins", num_bins, minimum=1)
+    low, high = check_range("low", low), check_range("high", high)
     if not high > low:
         raise ValueError(f"high must be > low, got low={low}, high={high}")
+    if conf.size == 0:
+        raise ValueError("conf must hold at least one confidence, got none")
+    if not (np.isfinite(conf).all() and conf.min() >= low and conf.max() <= high):
+        raise ValueError(f"conf must be finite and within [low, high] = [{low:g}, {high:g}], "
+                         f"got min {conf.min()}, max {conf.max()}")
     edges = np.linspace(low, high, num_bins + 1)
     idx = np.clip(((conf - low) / (high - low) * num_bins).astype(int), 0, num_bins - 1)
     count = np.bincount(idx, minlength=num_bins).astype(float)

@@ -184,6 +184,14 @@ def false_alarm_rate(normal_scores, threshold, confidence_level: float = 0.95) -
         ``{"rate", "low", "high", "alarms", "n"}``.
     """
     s = _concrete_scores("normal_scores", normal_scores)
-    k = int(np.sum(s > float(threshold)))
+    if s.size == 0:
+        raise ValueError("normal_scores must hold at least one score, got none")
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        raise ValueError(f"threshold must be a number, got {threshold!r}") from None
+    if np.isnan(t):
+        raise ValueError("threshold must be a number (inf for never), got NaN")
+    k = int(np.sum(s > t))
     low, high = binomial_interval(k, s.size, confidence_level)
     return {"rate": k / s.size, "low": low, "high": high, "alarms": k, "n": int(s.size)}
