@@ -120,3 +120,19 @@ def test_majority_filter_removes_blips_and_causal_uses_no_future():
     np.testing.assert_array_equal(fc[:20], qc[:20])
     with pytest.raises(ValueError, match="window must be"):
         majority_filter(p, 0)
+
+
+def test_degenerate_inputs_are_named():
+    from ivadjax.eval import frame_metrics, majority_filter
+
+    with pytest.raises(ValueError, match=r"pred must be boolean \(or 0/1\)"):
+        majority_filter(np.array([0.1, 0.2, 0.1, 0.3]))  # probabilities, not decisions
+    with pytest.raises(ValueError, match="at least one frame"):
+        majority_filter(np.zeros((2, 0), bool))
+    with pytest.raises(ValueError, match="at least one episode and frame"):
+        frame_metrics(np.zeros((0, 5), bool), np.zeros((0, 5), bool), dt=0.1)
+    # numpy scalars are numbers of seconds too
+    m = frame_metrics(np.array([1, 1, 0]), np.array([0, 1, 1]), dt=np.float32(0.1))
+    assert m["f1"] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="dt must be a positive number"):
+        frame_metrics(np.array([1]), np.array([1]), dt=True)

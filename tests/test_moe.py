@@ -155,6 +155,8 @@ def test_gate_stream_matches_whole_episode(trained):
         moe.gate_stream_step(gate, state, np.array([np.nan, 0.0]), 0.0, 0)
     with pytest.raises(ValueError, match="eps_t must be 2 finite"):
         moe.gate_stream_step(gate, state, jnp.zeros(3), 0.0, 0)
+    with pytest.raises(ValueError, match="phase_t must be one finite number"):
+        moe.gate_stream_step(gate, state, eps[0, 0], float("nan"), 0)  # NaN for a whole window
 
 
 def test_gate_training_is_deterministic_and_checks_input():

@@ -27,12 +27,13 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import check_positive_int
+from ivadjax._checks import check_positive_int, is_concrete
 
 __all__ = ["frame_metrics", "majority_filter"]
 
@@ -69,8 +70,12 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
     if pred.shape != label.shape:
         raise ValueError(f"pred and label must have the same shape, got {pred.shape} "
                          f"and {label.shape}")
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+    if not (isinstance(dt, numbers.Real) and not isinstance(dt, bool) and math.isfinite(dt)
+            and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
+    if pred.size == 0:
+        raise ValueError(f"pred and label must hold at least one episode and frame, got shape "
+                         f"{pred.shape}")
     tp = float(np.sum(pred & label)); fp = float(np.sum(pred & ~label))
     fn = float(np.sum(~pred & label)); tn = float(np.sum(~pred & ~label))
     precision = tp / (tp + fp) if tp + fp else 0.0
@@ -144,8 +149,13 @@ def majority_filter(pred, window: int = 8, *, causal: bool = False) -> jax.Array
         Boolean array of the same shape as ``pred``.
     """
     window = check_positive_int("window", window)
-    p = jnp.asarray(pred)
+    if is_concrete(pred):
+        p = jnp.asarray(_as_bool_bt("pred", pred).reshape(np.shape(pred)))
+    else:  # traced: the 0/1 check needs values
+        p = jnp.asarray(pred)
     if p.ndim not in (1, 2):
         raise ValueError(f"pred must have shape [B, T] or [T], got {tuple(p.shape)}")
+    if p.shape[-1] == 0:
+        raise ValueError(f"pred must hold at least one frame, got shape {tuple(p.shape)}")
     out = _majority(p.reshape((-1, p.shape[-1])).astype(bool), np.int32(window), bool(causal))
     return out.reshape(p.shape)

@@ -597,6 +597,9 @@ def gate_stream_step(gate: Gate, state: GateStream, eps_t, phase_t, skill_t, gro
                                        or np.isfinite(np.asarray(eps_t, np.float32)).all()):
         raise ValueError(f"eps_t must be {e} finite expert scores ({list(gate.expert_names)}), "
                          f"got shape {np.shape(eps_t)}")
+    if not isinstance(phase_t, jax.Array):  # a host value, checked here (a device one is not)
+        if not (np.ndim(phase_t) == 0 and np.isfinite(np.asarray(phase_t, np.float64))):
+            raise ValueError(f"phase_t must be one finite number, got {phase_t!r}")
     if not isinstance(skill_t, jax.Array):
         if not (np.ndim(skill_t) == 0 and float(skill_t).is_integer()
                 and 0 <= int(skill_t) < gate.num_skills):
