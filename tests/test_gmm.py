@@ -446,3 +446,41 @@ def test_detect_rejects_bad_shapes_and_nan():
     bad = x_out.copy(); bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="x_out must be finite"):
         G.gmr_detect(det, x_in, bad)
+
+
+def test_moment_matched_covariance_is_centred_and_matches_float64():
+    # An output far from zero with a tiny spread: the raw second moment minus mu mu^T
+    # cancels in float32 (it went negative at some frames, and the distances NaN).
+    rng = np.random.default_rng(0)
+    x_in = rng.normal(size=(400, 2)).astype(np.float32)
+    x = np.c_[x_in, np.full((400, 1), 3.0, np.float32)]
+    g = G.fit_gmm(x, 2, key=jax.random.key(0))
+    c = G.condition(g, x_in, [0, 1], [2])
+    w = np.asarray(c.weights, np.float64)
+    w /= w.sum(1, keepdims=True)  # float32 weights sum to 1 +- 1e-7: times |mu|^2, too much
+    m = np.asarray(c.means, np.float64)[..., 0]
+    cc = np.asarray(c.covariances, np.float64)[:, 0, 0]
+    ref = (w * (cc[None] + m * m)).sum(1) - (w * m).sum(1) ** 2  # float64: no cancellation
+    got = np.asarray(c.covariance)[:, 0, 0]
+    assert (got > 0).all()
+    np.testing.assert_allclose(got, ref, rtol=1e-3)
+    det = G.fit_gmr_detector(x_in, x[:, 2:], modalities={"f": [0]}, num_components=2,
+                             key=jax.random.key(0))
+    out = G.gmr_detect(det, x_in, x[:, 2:] + 0.01)
+    assert np.isfinite(np.asarray(det.d_max)).all() and np.isfinite(np.asarray(out.eps)).all()
+    assert bool(np.asarray(out.pred).all())  # 0.01 off a constant output is an anomaly
+
+
+@pytest.mark.parametrize("reg_covar, scale", [(1e-6, 100.0), (0.0, None)])
+def test_a_fit_left_with_nan_parameters_is_an_error(reg_covar, scale):
+    rng = np.random.default_rng(0)
+    if scale is None:  # a constant column without regularisation
+        x = np.c_[rng.normal(size=200), np.full(200, 5.0)].astype(np.float32)
+    else:  # the same quantity in two units: singular in float32 at this scale
+        t = scale * rng.normal(size=400)
+        x = np.c_[t, 2 * t].astype(np.float32)
+    with pytest.raises(ValueError, match="NaN/inf parameters.*reg_covar"):
+        G.fit_gmm(x, 1, key=jax.random.key(0), reg_covar=reg_covar)
+    # under a transformation the check stays out of the way (no host sync in the trace)
+    traced = jax.jit(lambda r: G.fit_gmm(x, 1, key=jax.random.key(0), reg_covar=r).means)(reg_covar)
+    assert traced.shape == (1, 2)

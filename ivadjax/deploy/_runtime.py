@@ -230,9 +230,8 @@ def _score_core_full(f, x_in, x_out, thresholds, modalities, alpha):
     k = np.argmax(w, axis=1)
     means = f["mu_o"][None] + np.einsum("koi,nki->nko", f["gain"], diff)  # [N, K, O]
     mean = np.einsum("nk,nko->no", w, means)
-    cov = (np.einsum("nk,koq->noq", w, f["cond_cov"])
-           + np.einsum("nk,nko,nkq->noq", w, means, means)
-           - mean[:, :, None] * mean[:, None, :])
+    dev = means - mean[:, None, :]  # centred, as ivadjax/gmm/_gmr.py
+    cov = np.einsum("nk,koq->noq", w, f["cond_cov"]) + np.einsum("nk,nko,nkq->noq", w, dev, dev)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     resid = x_out - mean
     dists = []

@@ -212,8 +212,8 @@ def _gmr_frame(c, mods, x_in, x_out, skill, thresholds, alpha, conformal):
     comp = jnp.argmax(w)
     means = pick["mu_o"] + jnp.einsum("koi,ki->ko", pick["gain"], diff)  # [K, O]
     mean = w @ means
-    cov = (jnp.einsum("k,koq->oq", w, pick["cond_cov"])
-           + jnp.einsum("k,ko,kq->oq", w, means, means) - mean[:, None] * mean[None, :])
+    dev = means - mean[None]  # centred, as ivadjax/gmm/_gmr.py
+    cov = jnp.einsum("k,koq->oq", w, pick["cond_cov"]) + jnp.einsum("k,ko,kq->oq", w, dev, dev)
     resid = x_out - mean
     dist = []
     for dims in mods:

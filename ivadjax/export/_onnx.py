@@ -74,9 +74,9 @@ def scoring_function(detector: GMRDetector, dtype=jnp.float32):
         onehot = (k[:, None] == jnp.arange(num_k)[None]).astype(dtype)  # [N, K]
         means = c["mu_o"][None] + jnp.einsum("koi,nki->nko", c["gain"], diff)  # [N, K, O]
         mean = jnp.einsum("nk,nko->no", w, means)
+        dev = means - mean[:, None, :]  # centred, as ivadjax/gmm/_gmr.py
         cov = (jnp.einsum("nk,koq->noq", w, c["cond_cov"])
-               + jnp.einsum("nk,nko,nkq->noq", w, means, means)
-               - mean[:, :, None] * mean[:, None, :])
+               + jnp.einsum("nk,nko,nkq->noq", w, dev, dev))
         resid = x_out - mean
         dist = []
         for dims in mods:

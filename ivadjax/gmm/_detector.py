@@ -266,4 +266,12 @@ def fit_gmr_detector(x_in, x_out, *, modalities: Mapping[str, Sequence[int]],
     dist, comp = _distances_jit(provisional, x_in, x_out)
     d_max = _thresholds(dist, comp, w, jnp.asarray(threshold_quantile, x.dtype),
                         k=gmm.num_components)
-    return provisional.replace(d_max=jnp.maximum(d_max, min_threshold))
+    d_max = jnp.maximum(d_max, min_threshold)
+    if is_concrete(d_max):
+        with jax.ensure_compile_time_eval():
+            finite = bool(jnp.all(jnp.isfinite(d_max)))
+        if not finite:
+            raise ValueError("x_out gave NaN/inf thresholds: the regression's covariance is "
+                             "singular at some training frames; raise reg_covar (now "
+                             f"{reg_covar}) or fit in float64")
+    return provisional.replace(d_max=d_max)

@@ -531,9 +531,31 @@ def fit_gmm(x, num_components: int, *, key, covariance_type: str = "full",
     x, w, k, max_iter, tol, reg_covar, fixed = _checked(
         x, num_components, key=key, covariance_type=covariance_type, max_iter=max_iter,
         tol=tol, reg_covar=reg_covar, init=init, weights=weights)
-    return _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
-                max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x),
-                chunk=_chunk_length(x))
+    out = _fit(x, w, key, tol, reg_covar, k=k, covariance_type=covariance_type,
+               max_iter=max_iter, init=init, fixed=fixed, block=_block_size(x),
+               chunk=_chunk_length(x))
+    _check_fitted_finite(out, reg_covar)
+    return out
+
+
+def _check_fitted_finite(gmm, reg_covar) -> None:
+    """Raises if a concrete fit came out with NaN/inf parameters (no-op on tracers).
+
+    A covariance that is singular in the working precision (columns that are exact
+    functions of each other, a column constant with ``reg_covar = 0``) fails its
+    Cholesky factorisation and leaves NaN behind, silently, inside the compiled loop.
+    """
+    leaves = (gmm.means, gmm.covariances, gmm.weights)
+    if not is_concrete(*leaves):
+        return
+    with jax.ensure_compile_time_eval():
+        ok = bool(jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in leaves])))
+    if not ok:
+        reg = f"{float(reg_covar):g}" if is_concrete(reg_covar) else "traced"
+        raise ValueError(
+            f"x gave a mixture with NaN/inf parameters: a covariance is singular in "
+            f"{gmm.means.dtype} (columns that are exact functions of each other, or a "
+            f"constant column). Raise reg_covar (now {reg}) or fit in float64.")
 
 
 def _checked(x, num_components, *, key, covariance_type, max_iter, tol, reg_covar, init,

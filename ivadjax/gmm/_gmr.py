@@ -11,6 +11,11 @@ and its moment-matched single Gaussian (the GMR prediction and its covariance):
 
     mu^O(x)    = sum_k w_k mu_k^O|I
     Sigma^O(x) = sum_k w_k (Sigma_k^O|I + mu_k^O|I mu_k^O|I^T) - mu^O mu^O^T
+               = sum_k w_k (Sigma_k^O|I + (mu_k^O|I - mu^O)(mu_k^O|I - mu^O)^T)
+
+The second, centred form is the one computed (here, in the numpy runtime and in the
+exported graphs): it is a sum of positive semi-definite terms, while the first
+cancels in float32 when |mu^O|^2 dwarfs the variance.
 """
 
 from __future__ import annotations
@@ -73,9 +78,11 @@ def _condition(gmm: GMM, x_in: jax.Array, in_dims: tuple, out_dims: tuple) -> Co
                 - 0.5 * len(in_dims) * math.log(2.0 * math.pi))
     weights = jax.nn.softmax(jnp.log(gmm.weights)[None] + log_marg, axis=1)  # [N, K]
     mean = jnp.einsum("nk,nko->no", weights, means)
-    second = jnp.einsum("nk,koq->noq", weights, cond_cov) \
-        + jnp.einsum("nk,nko,nkq->noq", weights, means, means)
-    covariance = second - mean[:, :, None] * mean[:, None, :]
+    # centred: sum_k w_k (Sigma_k + (mu_k - mu)(mu_k - mu)^T); the raw second moment
+    # minus mu mu^T cancels in float32 when |mu|^2 dwarfs the variance
+    dev = means - mean[:, None, :]  # [N, K, O]
+    covariance = jnp.einsum("nk,koq->noq", weights, cond_cov) \
+        + jnp.einsum("nk,nko,nkq->noq", weights, dev, dev)
     covariance = 0.5 * (covariance + jnp.swapaxes(covariance, 1, 2))
     return Conditional(weights=weights, means=means, covariances=cond_cov, mean=mean,
                        covariance=covariance)
