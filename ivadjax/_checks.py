@@ -24,6 +24,8 @@ __all__ = [
     "check_array",
     "check_rank",
     "check_finite",
+    "all_finite",
+    "value_range",
     "check_positive_int",
     "check_int",
     "check_range",
@@ -122,6 +124,25 @@ def _all_finite(x) -> jax.Array:
     return jnp.all(jnp.isfinite(x))
 
 
+def all_finite(*xs) -> bool:
+    """True if every (concrete) array in ``xs`` is free of NaN and inf.
+
+    Reduced where each array lives, one compiled program per shape, and eagerly even
+    when the caller traces a function that closes over them (a scalar comes to the
+    host per array). Integer arrays are finite.
+    """
+    with jax.ensure_compile_time_eval():
+        return all(not jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+                   or bool(_all_finite(jnp.asarray(x))) for x in xs)
+
+
+def value_range(x, axis=None) -> tuple:
+    """``(min, max)`` of a concrete array as numpy values, reduced where it lives and
+    eagerly even inside a caller's trace (only the two results come to the host)."""
+    with jax.ensure_compile_time_eval():
+        return np.asarray(jnp.min(x, axis=axis)), np.asarray(jnp.max(x, axis=axis))
+
+
 def check_finite(name: str, x) -> None:
     """Raises if a concrete ``x`` holds NaN or inf (no-op on tracers).
 
@@ -130,11 +151,8 @@ def check_finite(name: str, x) -> None:
     """
     if not is_concrete(x):
         return
-    if isinstance(x, jax.Array):
-        # eager even inside a caller's trace (a closed-over concrete array)
-        with jax.ensure_compile_time_eval():
-            if not jnp.issubdtype(x.dtype, jnp.inexact) or bool(_all_finite(x)):
-                return
+    if isinstance(x, jax.Array) and all_finite(x):
+        return
     bad = ~np.isfinite(np.asarray(x))
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])

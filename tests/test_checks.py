@@ -124,9 +124,14 @@ def test_value_checks_run_eagerly_on_arrays_a_callers_jit_closes_over():
     # jax op on it would be staged into that trace: the checks must reduce it eagerly
     # (or on the host), and still refuse a bad value.
     bad = jnp.array([1.0, jnp.nan])
+    good = bad[:1]  # sliced here: inside the lambda it would be a tracer, never checked
     with pytest.raises(ValueError, match="x must be finite"):
         jax.jit(lambda s: C.check_finite("x", bad) or s)(1.0)
-    assert float(jax.jit(lambda s: (C.check_finite("x", bad[:1]), s * bad[0])[1])(2.0)) == 2.0
+    assert float(jax.jit(lambda s: (C.check_finite("x", good), s * good[0])[1])(2.0)) == 2.0
+    assert C.all_finite(good, jnp.arange(3)) and not C.all_finite(good, bad)
+    ints = jnp.array([3, -1, 2])
+    lo, hi = jax.jit(lambda s: (C.value_range(ints), s)[0])(0)
+    assert (int(lo), int(hi)) == (-1, 3)
 
 
 def test_public_functions_under_a_callers_jit_equal_the_eager_calls():

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import as_float_array, check_dims, is_concrete
+from ivadjax._checks import all_finite, as_float_array, check_dims, is_concrete
 from ivadjax._confidence import confidence  # eq. 5, shared by every expert
 from ivadjax._types import ExpertOutput
 from ivadjax.gmm._em import fit_gmm
@@ -267,11 +267,8 @@ def fit_gmr_detector(x_in, x_out, *, modalities: Mapping[str, Sequence[int]],
     d_max = _thresholds(dist, comp, w, jnp.asarray(threshold_quantile, x.dtype),
                         k=gmm.num_components)
     d_max = jnp.maximum(d_max, min_threshold)
-    if is_concrete(d_max):
-        with jax.ensure_compile_time_eval():
-            finite = bool(jnp.all(jnp.isfinite(d_max)))
-        if not finite:
-            raise ValueError("x_out gave NaN/inf thresholds: the regression's covariance is "
-                             "singular at some training frames; raise reg_covar (now "
-                             f"{reg_covar}) or fit in float64")
+    if is_concrete(d_max) and not all_finite(d_max):
+        raise ValueError("x_out gave NaN/inf thresholds: the regression's covariance is "
+                         "singular at some training frames; raise reg_covar (now "
+                         f"{reg_covar}) or fit in float64")
     return provisional.replace(d_max=d_max)

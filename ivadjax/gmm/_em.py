@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import (as_float_array, check_choice, check_positive_int,
+from ivadjax._checks import (all_finite, as_float_array, check_choice, check_positive_int,
                              is_concrete)
 from ivadjax.gmm._mixture import COVARIANCE_TYPES, GMM, _log_det_prec_chol
 
@@ -546,16 +546,11 @@ def _check_fitted_finite(gmm, reg_covar) -> None:
     Cholesky factorisation and leaves NaN behind, silently, inside the compiled loop.
     """
     leaves = (gmm.means, gmm.covariances, gmm.weights)
-    if not is_concrete(*leaves):
-        return
-    with jax.ensure_compile_time_eval():
-        ok = bool(jnp.all(jnp.array([jnp.all(jnp.isfinite(a)) for a in leaves])))
-    if not ok:
-        reg = f"{float(reg_covar):g}" if is_concrete(reg_covar) else "traced"
+    if is_concrete(*leaves) and not all_finite(*leaves):  # concrete: reg_covar is too
         raise ValueError(
             f"x gave a mixture with NaN/inf parameters: a covariance is singular in "
             f"{gmm.means.dtype} (columns that are exact functions of each other, or a "
-            f"constant column). Raise reg_covar (now {reg}) or fit in float64.")
+            f"constant column). Raise reg_covar (now {float(reg_covar):g}) or fit in float64.")
 
 
 def _checked(x, num_components, *, key, covariance_type, max_iter, tol, reg_covar, init,

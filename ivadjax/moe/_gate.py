@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ivadjax._checks import (as_float_array, check_array, check_int, check_key,
-                             check_positive_int, check_range, is_concrete)
+                             check_positive_int, check_range, is_concrete, value_range)
 from ivadjax._trainer import TrainConfig, fit, init_state
 from ivadjax.moe._gate_net import CausalGateNet
 
@@ -138,7 +138,7 @@ def _check_inputs(eps, phase, skill, num_skills, label=None):
         raise ValueError(f"skill must be an integer array of shape {(b, t)}, got "
                          f"{skill.dtype}{tuple(skill.shape)}")
     if is_concrete(skill) and skill.size:
-        lo, hi = int(np.min(np.asarray(skill))), int(np.max(np.asarray(skill)))  # on the host
+        lo, hi = (int(v) for v in value_range(skill))
         if lo < 0 or hi >= num_skills:
             raise ValueError(f"skill values must be in [0, {num_skills}), got [{lo}, {hi}]")
     if label is not None:
@@ -164,8 +164,7 @@ def _check_groups(groups, num_groups, shape):
                          f"inputs, got {num_groups!r}")
     num_groups = tuple(check_positive_int(f"num_groups[{i}]", g) for i, g in enumerate(num_groups))
     if is_concrete(groups) and groups.size:
-        lo = np.min(np.asarray(groups), axis=(0, 1))  # on the host: a concrete array
-        hi = np.max(np.asarray(groups), axis=(0, 1))  # may be closed over by a trace
+        lo, hi = value_range(groups, axis=(0, 1))
         bad = [i for i in range(e) if lo[i] < 0 or hi[i] >= num_groups[i]]
         if bad:
             raise ValueError(f"groups of input(s) {bad} are outside [0, num_groups)")

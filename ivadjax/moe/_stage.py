@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ivadjax._checks import check_array, check_key, check_positive_int, is_concrete
+from ivadjax._checks import check_array, check_key, check_positive_int, is_concrete, value_range
 from ivadjax.models._features import check_images
 
 __all__ = ["STAGES", "StageClassifier", "StageModel", "stage_classifier_init",
@@ -88,7 +88,7 @@ def _check(frames, skill, num_skills=None):
     if not jnp.issubdtype(skill.dtype, jnp.integer):
         raise ValueError(f"skill must be integer skill indices, got dtype {skill.dtype}")
     if num_skills is not None and is_concrete(skill) and skill.size:
-        lo, hi = int(np.min(np.asarray(skill))), int(np.max(np.asarray(skill)))  # on the host
+        lo, hi = (int(v) for v in value_range(skill))
         if lo < 0 or hi >= num_skills:
             raise ValueError(f"skill indices must be in [0, {num_skills}), got range [{lo}, {hi}]")
 
