@@ -31,6 +31,19 @@ def test_winner_takes_all_is_eq_11_with_ties_to_the_later_expert():
         moe.winner_takes_all([])
 
 
+def test_winner_takes_all_never_lets_a_nan_confidence_win():
+    gmr = out([True, False], [np.nan, 0.6])
+    vis = out([False, True], [0.8, np.nan])
+    with pytest.raises(ValueError, match=r"outputs\[0\]\.conf holds NaN"):
+        moe.winner_takes_all([gmr, vis])
+    # under a caller's jit the check cannot run: the finite expert wins each frame
+    pred, conf = jax.jit(moe.winner_takes_all)([gmr, vis])
+    np.testing.assert_array_equal(pred, [False, False])
+    np.testing.assert_allclose(conf, [0.8, 0.6])
+    _, both = jax.jit(moe.winner_takes_all)([out([True], [np.nan]), out([False], [np.nan])])
+    assert np.isnan(np.asarray(both)).all()
+
+
 def test_stage_output_eqs_9_and_10():
     probs = np.array([[0.7, 0.2, 0.1],    # pre expected, predicted pre -> ok, 0.7 / 1
                       [0.5, 0.4, 0.1],    # {pre, effect} expected -> ok, 0.5 / 2

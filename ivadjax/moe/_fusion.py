@@ -15,6 +15,7 @@ from typing import Sequence
 
 import jax.numpy as jnp
 
+from ivadjax._checks import is_concrete
 from ivadjax._types import ExpertOutput
 
 __all__ = ["winner_takes_all", "stack_outputs"]
@@ -40,17 +41,29 @@ def winner_takes_all(outputs: Sequence[ExpertOutput]):
 
     Args:
         outputs: E expert outputs, fields of equal shape ``[B, T]`` (or ``[N]``); ties
-            in confidence go to the expert that comes later.
+            in confidence go to the expert that comes later. Confidences must not be
+            NaN: concrete ones are checked; under a caller's jit a NaN confidence never
+            wins (a frame where every expert's is NaN keeps NaN).
 
     Returns:
         ``(pred, conf)``: the winner's prediction and confidence, each ``[B, T]``.
+
+    Raises:
+        ValueError: the outputs differ in shape, there are none, or a concrete
+            confidence is NaN (``argmax`` would let it win every frame it appears in).
 
     Example:
         >>> pred, conf = winner_takes_all([gmr_out, visual_out])  # eq. 11
     """
     s = stack_outputs(outputs)
+    if is_concrete(s.conf) and bool(jnp.isnan(s.conf).any()):
+        bad = [i for i in range(s.conf.shape[-1]) if bool(jnp.isnan(s.conf[..., i]).any())]
+        raise ValueError(f"outputs[{bad[0]}].conf holds NaN: a NaN confidence cannot be "
+                         "ranked against the other experts'")
     e = s.conf.shape[-1]
-    # Reversed argmax picks the last of equal maxima: ties to the later expert.
-    winner = e - 1 - jnp.argmax(jnp.flip(s.conf, axis=-1), axis=-1)
+    # Reversed argmax picks the last of equal maxima: ties to the later expert. NaN
+    # ranks below every number (jnp.argmax would pick it first).
+    ranked = jnp.where(jnp.isnan(s.conf), -jnp.inf, s.conf)
+    winner = e - 1 - jnp.argmax(jnp.flip(ranked, axis=-1), axis=-1)
     take = lambda a: jnp.take_along_axis(a, winner[..., None], axis=-1)[..., 0]  # noqa: E731
     return take(s.pred).astype(bool), take(s.conf)
