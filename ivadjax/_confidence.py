@@ -24,7 +24,8 @@ def confidence(eps: jax.Array, alpha) -> jax.Array:
 
     Args:
         eps: ``[...]`` scores relative to their threshold (``eps > 1`` is an anomaly).
-        alpha: slope (>= 0), a scalar or broadcastable to ``eps``; 0 gives 0.5 everywhere.
+        alpha: slope (>= 0), a scalar or broadcastable to ``eps``; 0 gives 0.5 at every
+            finite ``eps`` (an infinite ``eps`` with ``alpha`` 0 gives NaN).
 
     Returns:
         ``[...]`` confidences in [0.5, 1].
