@@ -9,6 +9,7 @@ the values are tracers, and only the shape checks apply there.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Sequence
 
@@ -75,7 +76,12 @@ def as_float_array(name: str, x, *, rank: int | None = None, finite: bool = True
         raise ValueError(f"{name} must be numeric, got dtype {dtype}")
     target = jnp.promote_types(dtype, jnp.float32) if jnp.issubdtype(dtype, jnp.floating) \
         else jnp.float32
-    x = jnp.asarray(x, dtype=jax.dtypes.canonicalize_dtype(target))
+    concrete = is_concrete(x)
+    # Eagerly for a concrete input: under a caller's jit, jnp.asarray of a numpy array
+    # it closes over would be staged into the trace (a tracer), and every value check
+    # after this one would be skipped.
+    with jax.ensure_compile_time_eval() if concrete else contextlib.nullcontext():
+        x = jnp.asarray(x, dtype=jax.dtypes.canonicalize_dtype(target))
     if rank is not None:
         check_rank(name, x, rank)
     if finite:

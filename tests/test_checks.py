@@ -134,6 +134,23 @@ def test_value_checks_run_eagerly_on_arrays_a_callers_jit_closes_over():
     assert (int(lo), int(hi)) == (-1, 3)
 
 
+def test_numpy_arrays_a_callers_jit_closes_over_are_still_checked():
+    # jnp.asarray of a closed-over numpy array would be staged into the caller's trace:
+    # the conversion runs eagerly, so the value checks after it still see the values
+    from ivadjax import gmm
+
+    with pytest.raises(ValueError, match="x must be finite"):
+        jax.jit(lambda: C.as_float_array("x", np.array([1.0, np.nan])))()
+    negative = np.array([[1.0, -1.0]], np.float32)  # variances, [K, D]
+    with pytest.raises(ValueError, match="positive definite"):
+        jax.jit(lambda: gmm.make_gmm([1.0], [[0.0, 0.0]], negative,
+                                     covariance_type="diag").means)()
+    # traced inputs still pass through (checked by nobody, as before)
+    got = jax.jit(lambda v: gmm.make_gmm([1.0], [[0.0, 0.0]], v, covariance_type="diag")
+                  .covariances)(np.array([[1.0, 2.0]], np.float32))
+    np.testing.assert_allclose(got, [np.diag([1.0, 2.0])])
+
+
 def test_public_functions_under_a_callers_jit_equal_the_eager_calls():
     from ivadjax import gmm, knn, moe
     from ivadjax.moe._gate import Gate, _init_params

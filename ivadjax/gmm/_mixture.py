@@ -150,7 +150,10 @@ def make_gmm(weights, means, covariances, *, covariance_type: str = "full") -> G
         if covariances.shape != (k, d):
             raise ValueError(f"covariances (diag) must have shape ({k}, {d}), "
                              f"got {tuple(covariances.shape)}")
-        covariances = jax.vmap(jnp.diag)(covariances)
+        # eagerly where it can be: a caller's jit that closes over concrete variances
+        # would otherwise turn them into a tracer and skip the value checks below
+        with jax.ensure_compile_time_eval():
+            covariances = jax.vmap(jnp.diag)(covariances)
     if covariances.shape != (k, d, d):
         raise ValueError(f"covariances must have shape ({k}, {d}, {d}), "
                          f"got {tuple(covariances.shape)}")
