@@ -13,7 +13,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ivadjax._checks import is_concrete
 from ivadjax._types import ExpertOutput
@@ -56,14 +58,21 @@ def winner_takes_all(outputs: Sequence[ExpertOutput]):
         >>> pred, conf = winner_takes_all([gmr_out, visual_out])  # eq. 11
     """
     s = stack_outputs(outputs)
-    if is_concrete(s.conf) and bool(jnp.isnan(s.conf).any()):
-        bad = [i for i in range(s.conf.shape[-1]) if bool(jnp.isnan(s.conf[..., i]).any())]
-        raise ValueError(f"outputs[{bad[0]}].conf holds NaN: a NaN confidence cannot be "
-                         "ranked against the other experts'")
-    e = s.conf.shape[-1]
+    pred, conf, nan = _winner(s.pred, s.conf)
+    if is_concrete(nan) and bool(nan.any()):
+        raise ValueError(f"outputs[{int(np.argmax(np.asarray(nan)))}].conf holds NaN: a NaN "
+                         "confidence cannot be ranked against the other experts'")
+    return pred, conf
+
+
+@jax.jit
+def _winner(pred: jax.Array, conf: jax.Array):
+    """``[..., E]`` stacked fields -> the winner's ``pred`` and ``conf`` ``[...]``, and
+    ``[E]`` whether each expert's confidence holds NaN (one program per shape)."""
+    nan = jnp.isnan(conf)
     # Reversed argmax picks the last of equal maxima: ties to the later expert. NaN
     # ranks below every number (jnp.argmax would pick it first).
-    ranked = jnp.where(jnp.isnan(s.conf), -jnp.inf, s.conf)
-    winner = e - 1 - jnp.argmax(jnp.flip(ranked, axis=-1), axis=-1)
+    ranked = jnp.where(nan, -jnp.inf, conf)
+    winner = conf.shape[-1] - 1 - jnp.argmax(jnp.flip(ranked, axis=-1), axis=-1)
     take = lambda a: jnp.take_along_axis(a, winner[..., None], axis=-1)[..., 0]  # noqa: E731
-    return take(s.pred).astype(bool), take(s.conf)
+    return take(pred).astype(bool), take(conf), nan.reshape(-1, conf.shape[-1]).any(axis=0)
