@@ -416,6 +416,47 @@ def test_gate_learns_a_threshold_per_group():
         assert abs(float(p) - whole[0, t]) < 1e-5
 
 
+def test_gate_calibration_selects_without_indexing():
+    """The per-frame threshold scale and the shared slopes are selected by masked sums,
+    equal to indexing in value and gradient, and the loss's gradient holds no
+    scatter-add (XLA:GPU runs one into the few E x G cells as contended atomics)."""
+    from ivadjax.moe import _gate as G
+
+    rng = np.random.default_rng(3)
+    eps = jnp.asarray(rng.gamma(2.0, 0.5, (3, 7, 3)), jnp.float32)
+    group = jnp.asarray(rng.integers(0, 4, (3, 7, 3)), jnp.int32)
+    log_scale = jnp.asarray(rng.normal(0.0, 0.3, (3, 4)), jnp.float32)
+    log_alpha = jnp.asarray(rng.normal(0.5, 0.2, (2,)), jnp.float32)
+    alpha_index = (0, 1, 0)
+
+    def by_indexing(ls, la):  # the formula, written with gathers
+        x = jnp.maximum(eps, 0.0) * jnp.exp(-ls[jnp.arange(3), group])
+        a = jnp.exp(la[jnp.asarray(alpha_index)])
+        return x, jax.nn.sigmoid(a * (x - 1.0)), jax.nn.sigmoid(a * jnp.abs(x - 1.0))
+
+    def loss(f):
+        return lambda ls, la: sum(jnp.sum(o * w) for o, w in zip(f(ls, la), (1.0, 2.0, -0.5)))
+
+    ours = lambda ls, la: G._calibrate(eps, group, ls, la, alpha_index)  # noqa: E731
+    for a, b in zip(ours(log_scale, log_alpha), by_indexing(log_scale, log_alpha)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    g_ours = jax.grad(loss(ours), argnums=(0, 1))(log_scale, log_alpha)
+    g_ref = jax.grad(loss(by_indexing), argnums=(0, 1))(log_scale, log_alpha)
+    for a, b in zip(g_ours, g_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert "scatter" in str(jax.make_jaxpr(jax.grad(loss(by_indexing)))(log_scale, log_alpha))
+    eps_in, label, phase, skill = _EPS_IN
+    su = G._setup(eps_in, label, phase, skill, np.zeros(np.shape(eps_in), np.int32), (3, 1),
+                  (0, 0), expert_names=["a", "b"], num_skills=1, epochs=1, batch_size=4,
+                  val_fraction=0.25, patience=1, hidden=4, kernel=2, layers=1, early_frames=3)
+    params = G._init_params(jax.random.key(0), su.net, 2, 3, 1, 1, 2.0)
+    hyper = {"early_weight": 2.0, "pos_weight": 1.0, "pre_onset_weight": 1.0,
+             "smooth_weight": 1.0}
+    grad = jax.make_jaxpr(jax.grad(lambda p: G._gate_loss(p, su.data, jnp.arange(4), su.static,
+                                                           hyper)))(params)
+    assert "scatter" not in str(grad)
+
+
 def test_calibration_parameters_get_no_weight_decay():
     from ivadjax._trainer import make_optimizer
     from ivadjax.moe._gate import _decay_mask

@@ -102,10 +102,15 @@ class GateOutput(NamedTuple):
 
 def _calibrate(eps, group, log_scale, log_alpha, alpha_index):
     """eps, group ``[..., E]`` -> calibrated eps', p_e, c_e ``[..., E]``."""
-    e = eps.shape[-1]
-    ls = log_scale[jnp.arange(e), group]  # [..., E]
+    # Selections as masked sums, not as indexing (log_scale[arange(E), group]): the
+    # gradient of an indexing is a scatter-add of every frame of the batch into the
+    # few E x G cells, which XLA:GPU runs as contended atomic updates (2 s per epoch
+    # of the full run's gate on an H100); a masked sum's gradient is a reduction.
+    cells = group[..., None] == jnp.arange(log_scale.shape[-1])  # [..., E, G]
+    ls = jnp.sum(jnp.where(cells, log_scale, 0.0), axis=-1)  # [..., E]
     x = jnp.maximum(eps, 0.0) * jnp.exp(-ls)
-    alpha = jnp.exp(log_alpha[jnp.asarray(alpha_index)])  # [E]
+    pick = np.arange(log_alpha.shape[0])[:, None] == np.asarray(alpha_index)  # [A, E]
+    alpha = jnp.exp(jnp.sum(jnp.where(pick, log_alpha[:, None], 0.0), axis=0))  # [E]
     return x, jax.nn.sigmoid(alpha * (x - 1.0)), jax.nn.sigmoid(alpha * jnp.abs(x - 1.0))
 
 
