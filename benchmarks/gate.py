@@ -33,6 +33,9 @@ import numpy as np
 from _timing import timed
 from sweep import synthetic
 
+from ivadjax import _trainer as T
+from ivadjax.moe import _gate as G
+
 
 def _by_indexing(eps, group, log_scale, log_alpha, alpha_index):
     """The calibration of ``ivadjax.moe._gate._calibrate`` written with gathers."""
@@ -42,13 +45,7 @@ def _by_indexing(eps, group, log_scale, log_alpha, alpha_index):
 
 
 def _peer_loss(params, data, idx, static, hyper):  # a distinct static loss: its own program
-    return _gate_module()._gate_loss(params, data, idx, static, hyper)
-
-
-def _gate_module():
-    from ivadjax.moe import _gate
-
-    return _gate
+    return G._gate_loss(params, data, idx, static, hyper)
 
 
 def _inputs(episodes: int, steps: int):
@@ -64,9 +61,6 @@ def _inputs(episodes: int, steps: int):
 
 
 def main(argv=None):
-    from ivadjax import _trainer as T
-
-    G = _gate_module()
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=2000)
     p.add_argument("--steps", type=int, default=280)
@@ -74,8 +68,10 @@ def main(argv=None):
     p.add_argument("--epochs", type=int, default=5, help="timed epochs per repeat")
     p.add_argument("--repeats", type=int, default=3)
     args = p.parse_args(argv)
-    for name in ("episodes", "steps", "batch_size", "epochs", "repeats"):
-        if getattr(args, name) < 1 or (name == "episodes" and args.episodes < 2):
+    if args.episodes < 2:
+        p.error("--episodes must be at least 2 (training and validation episodes)")
+    for name in ("steps", "batch_size", "epochs", "repeats"):
+        if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be a positive integer")
     dev = jax.devices()[0]
     print(f"gate training, one epoch; jax {jax.__version__} on {dev.platform} "
