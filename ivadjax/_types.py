@@ -84,6 +84,9 @@ class Episodes:
     anomaly_taxonomy: Tuple[str, ...] = flax.struct.field(pytree_node=False, default=())
     segmentation_names: Tuple[str, ...] = flax.struct.field(pytree_node=False, default=())
 
+    _PER_EPISODE = ("features", "phase", "skill", "label", "anomaly", "frames", "onset",
+                    "segmentation")  # the fields with a leading B axis
+
     @property
     def num_episodes(self) -> int:
         return int(self.features.shape[0])
@@ -91,6 +94,26 @@ class Episodes:
     @property
     def num_steps(self) -> int:
         return int(self.features.shape[1])
+
+    def take(self, index) -> "Episodes":
+        """The episodes at ``index``: an int array, a boolean mask over ``B``, or a
+        ``slice`` (whose arrays are views: no copy of the camera frames)."""
+        import numpy as np
+
+        if isinstance(index, slice):
+            return self.replace(**{f: np.asarray(getattr(self, f))[index]
+                                   for f in self._PER_EPISODE if getattr(self, f) is not None})
+        index = np.asarray(index)
+        if index.dtype == bool:
+            if index.shape != (self.num_episodes,):
+                raise ValueError(f"index mask must have shape [B] = ({self.num_episodes},), "
+                                 f"got {index.shape}")
+            index = np.flatnonzero(index)
+        if index.ndim != 1 or not np.issubdtype(index.dtype, np.integer):
+            raise ValueError(f"index must be a 1-D integer array or boolean mask, got "
+                             f"{index.dtype}{index.shape}")
+        return self.replace(**{f: np.asarray(getattr(self, f))[index]
+                               for f in self._PER_EPISODE if getattr(self, f) is not None})
 
     def feature_index(self, name: str) -> int:
         """Column of feature ``name``; ``ValueError`` listing the names if unknown."""

@@ -426,6 +426,34 @@ def test_same_key_bit_identical_and_chunking_invariant(box_task, box_eps):
     assert np.abs(np.asarray(other.features) - np.asarray(box_eps.features)).max() > 1e-3
 
 
+def test_rollout_batches_equal_separate_rollouts(box_task, box_eps):
+    # The batches share chunks (an episode's rows move within them): with the native
+    # backend's fixed chunk size every episode is bit-identical to its own rollout call.
+    alone = sim.rollout(box_task, jax.random.PRNGKey(8), 3, backend="native")
+    both = sim.rollout_batches(box_task, {
+        "small": (jax.random.PRNGKey(8), 3, None),
+        "mixed": (jax.random.PRNGKey(7), 10, BOX_KINDS + BOX_KINDS)}, backend="native")
+    assert list(both) == ["small", "mixed"]
+    for got, want in ((both["small"], alone), (both["mixed"], box_eps)):
+        assert got.num_episodes == want.num_episodes and got.anomaly_names == want.anomaly_names
+        for name in ("features", "label", "anomaly", "phase", "skill", "onset"):
+            assert isinstance(getattr(got, name), jax.Array), name
+            np.testing.assert_array_equal(np.asarray(getattr(got, name)),
+                                          np.asarray(getattr(want, name)), err_msg=name)
+
+
+@pytest.mark.parametrize("batches, match", [
+    ({}, "batches must map"),
+    ({"a": (jax.random.PRNGKey(0), 2)}, r"batches\['a'\] must be"),
+    ({"a": (jax.random.PRNGKey(0), 0, None)}, r"batches\['a'\] num_episodes"),
+    ({"a": (jax.random.PRNGKey(0), 2, ("spill_push",))}, "missed_box"),
+    ({"a": (jax.random.PRNGKey(0), 2, None), "b": (jax.random.key(1), 2, None)}, "one kind"),
+])
+def test_rollout_batches_errors(box_task, batches, match):
+    with pytest.raises(ValueError, match=match):
+        sim.rollout_batches(box_task, batches, backend="native")
+
+
 def test_jitted_helpers_compile_once_per_task(box_task, box_eps):
     from ivadjax.sim import _rollout
 

@@ -57,13 +57,16 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
             ``anomalies``); default: normal only for :data:`NORMAL_ONLY` splits and the
             task's default mix for the others.
         backend, render: as ``ivadjax.sim.rollout``.
-        progress: a progress bar per split.
+        progress: a progress bar over the simulator's chunks.
         mesh: devices (``ivadjax.parallel.make_mesh``) that MJX splits every chunk of
             rollouts over; native MuJoCo (``backend`` ``"auto"`` on a CPU) runs on
             threads and does not use it.
 
     Returns:
-        ``{split: Episodes}`` in the order of ``sizes``.
+        ``{split: Episodes}`` in the order of ``sizes``: split ``s`` holds the episodes
+        of ``ivadjax.sim.rollout(task, split_key(key, s), sizes[s], ...)``. The splits
+        go through one simulation (``ivadjax.sim.rollout_batches``), so that they share
+        the simulator's chunks instead of padding one chunk each.
     """
     from ivadjax import sim
 
@@ -76,35 +79,25 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
         raise ValueError(f"anomalies names splits {unknown} that are not in sizes {list(sizes)}")
     if mesh is not None and sim.resolve_backend(backend) != "mjx":
         mesh = None
-    out = {}
+    batches = {}
     for name, n in sizes.items():
         n = check_int(f"sizes[{name!r}]", n, minimum=0)
-        if n == 0:
-            continue
-        kinds = anomalies.get(name, ("none",) if name in NORMAL_ONLY else None)
-        if progress:
-            print(f"[{task.name}] simulating {n} {name} episodes", flush=True)
-        out[name] = sim.rollout(task, split_key(key, name), n, anomalies=kinds,
-                                backend=backend, render=render, progress=progress, mesh=mesh)
-    return out
+        if n > 0:
+            kinds = anomalies.get(name, ("none",) if name in NORMAL_ONLY else None)
+            batches[name] = (split_key(key, name), n, kinds)
+    if not batches:
+        return {}
+    if progress:
+        counts = ", ".join(f"{n} {name}" for name, (_, n, _) in batches.items())
+        print(f"[{task.name}] simulating {counts} episodes", flush=True)
+    return sim.rollout_batches(task, batches, backend=backend, render=render,
+                               progress=progress, mesh=mesh)
 
 
 def take_episodes(episodes: Episodes, index) -> Episodes:
     """The episodes at ``index`` (int array or boolean mask over B)."""
     check_episodes(episodes)
-    index = np.asarray(index)
-    if index.dtype == bool:
-        if index.shape != (episodes.num_episodes,):
-            raise ValueError(f"index mask must have shape [B] = ({episodes.num_episodes},), "
-                             f"got {index.shape}")
-        index = np.flatnonzero(index)
-    if index.ndim != 1 or not np.issubdtype(index.dtype, np.integer):
-        raise ValueError(f"index must be a 1-D integer array or boolean mask, got "
-                         f"{index.dtype}{index.shape}")
-    per_episode = ("features", "phase", "skill", "label", "anomaly", "frames", "onset",
-                   "segmentation")
-    return episodes.replace(**{f: np.asarray(getattr(episodes, f))[index]
-                               for f in per_episode if getattr(episodes, f) is not None})
+    return episodes.take(index)
 
 
 def without_kind(episodes: Episodes, kind: Optional[str]) -> Episodes:

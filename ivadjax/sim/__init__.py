@@ -30,7 +30,8 @@ Module map (arrows point the way imports go; nothing imports back up):
 * ``_render.py``: camera frames and segmentation -> ``_model``.
 * ``_timing.py``: per-episode skill durations, onsets moved onto the episode's
   timeline, phase and skill per frame. Imports nothing from the package.
-* ``_rollout.py``: ``rollout``, the batched pipeline -> ``_spec``, ``_dmp``, ``_labels``,
+* ``_rollout.py``: ``rollout``, the batched pipeline, and ``rollout_batches``, several
+  batches through one simulation -> ``_spec``, ``_dmp``, ``_labels``,
   ``_timing``, ``_model``, the backends, ``_render``.
 * ``_patrol.py``: the mobile-camera ``patrol`` task (seed 001) and its shifted condition,
   ``SPEC`` and ``SHIFTED_SPEC`` -> ``_spec``; ``_patrol_rollout.py``: ``patrol_rollout``,
@@ -47,7 +48,7 @@ from ivadjax.sim._dmp import DMP, DMPTrajectory, dmp_phase, fit_dmp, integrate_d
 from ivadjax.sim._labels import twin_labels  # noqa: E402
 from ivadjax.sim._patrol_rollout import patrol_rollout, patrol_task, render_patrol  # noqa: E402
 from ivadjax.sim._registry import make_task, register_task, task_names  # noqa: E402
-from ivadjax.sim._rollout import BACKENDS, phase_and_skill, resolve_backend, rollout  # noqa: E402
+from ivadjax.sim._rollout import BACKENDS, phase_and_skill, resolve_backend, rollout, rollout_batches  # noqa: E402
 from ivadjax.sim._spec import TAXONOMY, Task, TaskSpec  # noqa: E402
 
 __all__ = [
@@ -69,6 +70,7 @@ __all__ = [
     "render_patrol",
     "resolve_backend",
     "rollout",
+    "rollout_batches",
     "task_names",
     "twin_labels",
 ]

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import Optional, Sequence
+from typing import Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +34,7 @@ from ivadjax.sim._dmp import fit_dmp
 from ivadjax.sim._model import Signals
 from ivadjax.sim._spec import Task, episode_names
 
-__all__ = ["rollout", "BACKENDS", "fit_skill_dmps", "phase_and_skill", "mjx_chunk_size",
+__all__ = ["rollout", "rollout_batches", "BACKENDS", "fit_skill_dmps", "phase_and_skill", "mjx_chunk_size",
            "resolve_backend"]
 
 BACKENDS = ("auto", "native", "mjx")
@@ -299,22 +299,105 @@ def rollout(
     Raises:
         ValueError: unknown anomaly or backend names, or invalid arguments.
     """
+    options = _check_options(task, chunk_size, nthread, render_workers)
+    draws = _draws(task, key, check_positive_int("num_episodes", num_episodes), anomalies)
+    return _on_device(_simulate(task, *draws, backend=resolve_backend(backend), render=render,
+                                segmentation=segmentation, progress=progress, mesh=mesh,
+                                **options))
+
+
+def rollout_batches(
+    task: Task,
+    batches: Mapping[str, tuple],
+    *,
+    backend: str = "auto",
+    render: bool = False,
+    segmentation: bool = False,
+    chunk_size: Optional[int] = None,
+    nthread: Optional[int] = None,
+    render_workers: Optional[int] = None,
+    progress: bool = False,
+    mesh=None,
+) -> dict:
+    """Several batches of episodes of one task through one simulation.
+
+    ``rollout_batches(task, {name: (key, n, anomalies)})[name]`` holds the episodes of
+    ``rollout(task, key, n, anomalies=anomalies)``: every episode is drawn from its own
+    batch's key exactly as there. The batches share the simulator's chunks, so a small
+    batch does not occupy a chunk of its own: on an accelerator every chunk is padded
+    to ``task.spec.max_chunk`` jobs, and six batches of an experiment in separate calls
+    cost six chunks even when all their jobs fit in one or two. With the native
+    backend (its chunk size is fixed per task) the episodes are bit-identical to
+    separate calls; MJX on an accelerator runs the same compiled chunk either way;
+    MJX on the CPU sizes its chunks by the number of jobs, so there they agree with
+    separate calls up to float32 rounding.
+
+    Args:
+        task: from :func:`~ivadjax.sim.make_task`.
+        batches: ``{name: (key, num_episodes, anomalies)}``, at least one;
+            ``anomalies`` as :func:`rollout`'s (None: the default mix).
+        backend, render, segmentation, chunk_size, nthread, render_workers, progress,
+            mesh: as :func:`rollout`, for all batches.
+
+    Returns:
+        ``{name: Episodes}`` in the order of ``batches``.
+
+    Raises:
+        ValueError: an empty or malformed ``batches``, or what :func:`rollout` raises.
+    """
+    options = _check_options(task, chunk_size, nthread, render_workers)
+    if not isinstance(batches, Mapping) or not batches:
+        raise ValueError(f"batches must map names to (key, num_episodes, anomalies), got {batches!r}")
+    draws, sizes = [], []
+    for name, batch in batches.items():
+        if not isinstance(batch, (tuple, list)) or len(batch) != 3:
+            raise ValueError(f"batches[{name!r}] must be (key, num_episodes, anomalies), got {batch!r}")
+        key, n, anomalies = batch
+        draws.append(_draws(task, key, check_positive_int(f"batches[{name!r}] num_episodes", n),
+                            anomalies))
+        sizes.append(len(draws[-1][0]))
+    kinds = np.concatenate([d[0] for d in draws])
+    try:
+        keys = [jnp.concatenate([d[i] for d in draws]) for i in (1, 2, 3)]
+    except (TypeError, ValueError) as err:
+        raise ValueError("batches' keys must all be of one kind (all jax.random.key or all "
+                         f"jax.random.PRNGKey): {err}") from None
+    episodes = _simulate(task, kinds, *keys, backend=resolve_backend(backend), render=render,
+                         segmentation=segmentation, progress=progress, mesh=mesh, **options)
+    start = np.concatenate([[0], np.cumsum(sizes)])
+    return {name: _on_device(episodes.take(slice(start[i], start[i + 1])))
+            for i, name in enumerate(batches)}
+
+
+def _check_options(task, chunk_size, nthread, render_workers) -> dict:
     if not isinstance(task, Task):
         raise ValueError(f"task must be a Task from make_task, got {type(task).__name__}")
-    num_episodes = check_positive_int("num_episodes", num_episodes)
     if chunk_size is not None:
         chunk_size = check_positive_int("chunk_size", chunk_size)
     if nthread is not None:
         nthread = check_positive_int("nthread", nthread)
     if render_workers is not None:
         render_workers = check_positive_int("render_workers", render_workers)
+    return dict(chunk_size=chunk_size, nthread=nthread, render_workers=render_workers)
+
+
+def _draws(task: Task, key, num_episodes: int, anomalies) -> tuple:
+    """One batch's anomaly kinds ``[B]`` and per-episode keys (episode, anomaly, noise)."""
     key = jnp.asarray(check_key("key", key))
-    backend = resolve_backend(backend)
-    render = render or segmentation
-    spec = task.spec
     k_kind, k_ep, k_an, k_noise = jax.random.split(key, 4)
     kinds = _assign_kinds(task, k_kind, num_episodes, anomalies)
-    B, T = num_episodes, task.num_frames
+    return (kinds, _stack_keys(k_ep, num_episodes), _stack_keys(k_an, num_episodes),
+            _stack_keys(k_noise, num_episodes))
+
+
+def _simulate(task: Task, kinds: np.ndarray, ep_keys, an_keys, noise_keys, *, backend: str,
+              render: bool, segmentation: bool, chunk_size: Optional[int],
+              nthread: Optional[int], render_workers: Optional[int], progress: bool,
+              mesh) -> Episodes:
+    """Episodes of given kinds ``[B]`` and per-episode keys ``[B]``: steps 3-6 above."""
+    render = render or segmentation
+    spec = task.spec
+    B, T = len(kinds), task.num_frames
 
     # Jobs: episode i, then its twin if anomalous (right after it).
     jobs_per_ep = np.where(kinds > 0, 2, 1)
@@ -323,9 +406,6 @@ def rollout(
     job_active = np.ones(len(job_ep), bool)
     job_active[job_start[:-1][kinds > 0] + 1] = False
     J = len(job_ep)
-    ep_keys = _stack_keys(k_ep, B)
-    an_keys = _stack_keys(k_an, B)
-    noise_keys = _stack_keys(k_noise, B)
 
     if backend == "native":
         from ivadjax.sim import _native_backend as nb
@@ -410,13 +490,15 @@ def rollout(
             images.update(segmentation=seg)
     else:
         images = {}
-    arrays = {k: jnp.asarray(v) for k, v in out.items()}
     if render:
-        arrays["frame_index"] = jnp.asarray(frame_index)
-    # Images stay in host memory (numpy): they are large and consumed by host-side
-    # feature extractors that batch them onto the device themselves.
-    return Episodes(
-        **arrays,
-        **images,
-        **episode_names(task, segmentation=segmentation),
-    )
+        out["frame_index"] = frame_index
+    return Episodes(**out, **images, **episode_names(task, segmentation=segmentation))
+
+
+def _on_device(episodes: Episodes) -> Episodes:
+    """``episodes`` with every array but the images as a jax array. Images stay in host
+    memory (numpy): they are large, and the feature extractors batch them onto the
+    device themselves."""
+    fields = ("features", "phase", "skill", "label", "anomaly", "onset", "frame_index")
+    return episodes.replace(**{f: jnp.asarray(getattr(episodes, f)) for f in fields
+                               if getattr(episodes, f) is not None})
