@@ -97,7 +97,8 @@ class Episodes:
 
     def take(self, index) -> "Episodes":
         """The episodes at ``index``: an int array, a boolean mask over ``B``, or a
-        ``slice`` (whose arrays are views: no copy of the camera frames)."""
+        ``slice`` (of numpy fields, such as the camera frames, a slice takes views, not
+        copies)."""
         import numpy as np
 
         if isinstance(index, slice):

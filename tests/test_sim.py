@@ -650,6 +650,14 @@ def test_rendered_frames_and_segmentation():
     # The box stands elsewhere in the missed_box episode: the object masks differ.
     obj = ep.segmentation == task.segmentation_classes.index("object")
     assert (obj[0, 0] != obj[1, 0]).sum() > 5
+    # Through one simulation with another batch, each batch keeps its own frames.
+    both = sim.rollout_batches(task, {"other": (jax.random.PRNGKey(3), 1, ("push_free",)),
+                                      "same": (jax.random.PRNGKey(2), 2, ("none", "missed_box"))},
+                               segmentation=True)
+    assert both["other"].frames.shape == (1, Tf, 32, 32, 3)
+    np.testing.assert_array_equal(both["same"].frames, ep.frames)
+    np.testing.assert_array_equal(both["same"].segmentation, ep.segmentation)
+    np.testing.assert_array_equal(np.asarray(both["same"].frame_index), np.asarray(ep.frame_index))
 
 
 # ---- plotting ---------------------------------------------------------------------------------

@@ -64,9 +64,10 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
 
     Returns:
         ``{split: Episodes}`` in the order of ``sizes``: split ``s`` holds the episodes
-        of ``ivadjax.sim.rollout(task, split_key(key, s), sizes[s], ...)``. The splits
-        go through one simulation (``ivadjax.sim.rollout_batches``), so that they share
-        the simulator's chunks instead of padding one chunk each.
+        of ``ivadjax.sim.rollout(task, split_key(key, s), sizes[s], ...)`` (as
+        ``ivadjax.sim.rollout_batches`` says: bit-identical with the native backend).
+        The splits go through that one simulation, so that they share the simulator's
+        chunks instead of padding one chunk each.
     """
     from ivadjax import sim
 

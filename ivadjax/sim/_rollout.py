@@ -299,9 +299,11 @@ def rollout(
     Raises:
         ValueError: unknown anomaly or backend names, or invalid arguments.
     """
+    num_episodes = check_positive_int("num_episodes", num_episodes)
     options = _check_options(task, chunk_size, nthread, render_workers)
-    draws = _draws(task, key, check_positive_int("num_episodes", num_episodes), anomalies)
-    return _on_device(_simulate(task, *draws, backend=resolve_backend(backend), render=render,
+    backend = resolve_backend(backend)
+    draws = _draws(task, key, num_episodes, anomalies)
+    return _on_device(_simulate(task, *draws, backend=backend, render=render,
                                 segmentation=segmentation, progress=progress, mesh=mesh,
                                 **options))
 
@@ -346,6 +348,7 @@ def rollout_batches(
         ValueError: an empty or malformed ``batches``, or what :func:`rollout` raises.
     """
     options = _check_options(task, chunk_size, nthread, render_workers)
+    backend = resolve_backend(backend)
     if not isinstance(batches, Mapping) or not batches:
         raise ValueError(f"batches must map names to (key, num_episodes, anomalies), got {batches!r}")
     draws, sizes = [], []
@@ -362,7 +365,7 @@ def rollout_batches(
     except (TypeError, ValueError) as err:
         raise ValueError("batches' keys must all be of one kind (all jax.random.key or all "
                          f"jax.random.PRNGKey): {err}") from None
-    episodes = _simulate(task, kinds, *keys, backend=resolve_backend(backend), render=render,
+    episodes = _simulate(task, kinds, *keys, backend=backend, render=render,
                          segmentation=segmentation, progress=progress, mesh=mesh, **options)
     start = np.concatenate([[0], np.cumsum(sizes)])
     return {name: _on_device(episodes.take(slice(start[i], start[i + 1])))
