@@ -101,10 +101,15 @@ class Episodes:
         copies)."""
         import numpy as np
 
-        if isinstance(index, slice):
-            return self.replace(**{f: np.asarray(getattr(self, f))[index]
-                                   for f in self._PER_EPISODE if getattr(self, f) is not None})
-        index = np.asarray(index)
+        if not isinstance(index, slice):
+            index = self._checked_index(np.asarray(index))
+        return self.replace(**{f: np.asarray(getattr(self, f))[index]
+                               for f in self._PER_EPISODE if getattr(self, f) is not None})
+
+    def _checked_index(self, index):
+        """A boolean mask over ``B`` as indices; ``ValueError`` unless 1-D integers."""
+        import numpy as np
+
         if index.dtype == bool:
             if index.shape != (self.num_episodes,):
                 raise ValueError(f"index mask must have shape [B] = ({self.num_episodes},), "
@@ -113,8 +118,7 @@ class Episodes:
         if index.ndim != 1 or not np.issubdtype(index.dtype, np.integer):
             raise ValueError(f"index must be a 1-D integer array or boolean mask, got "
                              f"{index.dtype}{index.shape}")
-        return self.replace(**{f: np.asarray(getattr(self, f))[index]
-                               for f in self._PER_EPISODE if getattr(self, f) is not None})
+        return index
 
     def feature_index(self, name: str) -> int:
         """Column of feature ``name``; ``ValueError`` listing the names if unknown."""

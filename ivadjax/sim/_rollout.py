@@ -498,10 +498,13 @@ def _simulate(task: Task, kinds: np.ndarray, ep_keys, an_keys, noise_keys, *, ba
     return Episodes(**out, **images, **episode_names(task, segmentation=segmentation))
 
 
+_IMAGES = ("frames", "segmentation")
+
+
 def _on_device(episodes: Episodes) -> Episodes:
     """``episodes`` with every array but the images as a jax array. Images stay in host
     memory (numpy): they are large, and the feature extractors batch them onto the
     device themselves."""
-    fields = ("features", "phase", "skill", "label", "anomaly", "onset", "frame_index")
+    fields = [f for f in Episodes._PER_EPISODE if f not in _IMAGES] + ["frame_index"]
     return episodes.replace(**{f: jnp.asarray(getattr(episodes, f)) for f in fields
                                if getattr(episodes, f) is not None})
