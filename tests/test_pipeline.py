@@ -74,6 +74,11 @@ def test_take_and_without_kind():
                                   np.asarray(ep.features)[[2, 0]])
     with pytest.raises(ValueError, match="kind must be one of"):
         P.without_kind(ep, "spill")
+    np.testing.assert_array_equal(ep.take(slice(1, 3)).anomaly, np.asarray(ep.anomaly)[1:3])
+    with pytest.raises(ValueError, match="index mask must have shape"):
+        P.take_episodes(ep, np.ones(ep.num_episodes + 1, bool))
+    with pytest.raises(ValueError, match="1-D integer array"):
+        P.take_episodes(ep, [[0, 1]])
 
 
 def test_expert_registry_order_and_errors():
