@@ -2,13 +2,14 @@
 (``experiments/moe/``) for seed 002's two tasks, box grasping and pouring.
 
 Each task is one run of ``ivadjax.pipeline.run_experiment`` into ``OUT/TASK/`` (a
-complete run folder that ``ivadjax eval`` can load); this module only runs them in
-turn and writes the combined ``OUT/metrics.json`` and ``OUT/table.md`` (the layout of
-seed 002's Table I, after the causal majority filter).
+complete run folder that ``ivadjax eval`` can load); this module only runs them, in
+turn or ``jobs`` at a time, and writes the combined ``OUT/metrics.json`` and
+``OUT/table.md`` (the layout of seed 002's Table I, after the causal majority filter).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 from typing import Callable, Sequence
 
@@ -23,15 +24,19 @@ def has_results(out_dir: str) -> bool:
 
 
 def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
-             tasks: Sequence[str] = TASKS, *, overwrite: bool = False) -> dict:
+             tasks: Sequence[str] = TASKS, *, overwrite: bool = False,
+             jobs: int = 1) -> dict:
     """Runs ``run_task(task, OUT/TASK)`` per task and writes the combined results.
 
     Args:
         out_dir: the demo's folder.
         run_task: runs one task's experiment into a folder and returns its metrics
-            (the command line passes the gin-configured ``run_experiment``).
+            (the command line passes the gin-configured ``run_experiment``, or with
+            ``--jobs`` a function that runs it in a process of its own).
         tasks: the tasks to run.
         overwrite: replace existing results.
+        jobs: how many ``run_task`` calls run at the same time (threads that wait on
+            them; 1: in turn). Every task runs to its end before an error is raised.
 
     Returns:
         ``{task: metrics}``.
@@ -45,7 +50,17 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
     if has_results(out_dir) and not overwrite:
         raise ValueError(f"{out_dir!r} holds earlier demo results; choose another --out or "
                          "pass --overwrite")
-    results = {t: run_task(t, os.path.join(out_dir, t)) for t in tasks}
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    if jobs == 1:
+        results = {t: run_task(t, os.path.join(out_dir, t)) for t in tasks}
+    else:
+        with concurrent.futures.ThreadPoolExecutor(min(jobs, len(tasks))) as pool:
+            futures = {t: pool.submit(run_task, t, os.path.join(out_dir, t)) for t in tasks}
+        errors = [f.exception() for f in futures.values() if f.exception() is not None]
+        if errors:
+            raise errors[0]
+        results = {t: f.result() for t, f in futures.items()}
     table = table_markdown({t: {k: m[k] for k in m["methods"]} for t, m in results.items()})
     write_json(combined, results)
     with open(os.path.join(out_dir, "table.md"), "w") as f:

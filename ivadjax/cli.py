@@ -16,6 +16,7 @@ import runpy
 import shutil
 import sys
 import tempfile
+import time
 from typing import Optional
 
 __all__ = ["main"]
@@ -191,20 +192,85 @@ def _cmd_demo(args) -> int:
                         "base.gin")
 
     def run_task(task, out):
-        # --seed and the task are gin bindings, so each run's operative config
-        # reproduces it.
-        params = [*args.gin_param, *_seed_binding(args.seed), f"run_experiment.task = '{task}'"]
-        return _run_config([base, *args.gin], params, out, args.overwrite, args.mcap,
+        return _run_config(*_demo_config(args, base, task), out, args.overwrite, args.mcap,
                            args.devices)
 
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs > 1 and args.coordinator is not None:
+        raise ValueError("--jobs runs the tasks in processes of this host; it does not "
+                         "go with --coordinator")
     process = _join_processes(args, args.out if _demo.has_results(args.out) else None)
+    t0 = time.perf_counter()
     with _results_folder(args.out, process) as out:
-        _demo.run_demo(out, run_task, tasks=args.tasks, overwrite=args.overwrite)
+        _demo.run_demo(out, run_task if args.jobs == 1 else _task_in_process(args, base),
+                       tasks=args.tasks, overwrite=args.overwrite, jobs=args.jobs)
+    print(f"demo: {len(args.tasks)} task(s) in {time.perf_counter() - t0:.1f} s "
+          f"(wall, {min(args.jobs, len(args.tasks))} at a time)")
     if process:
         print(f"process {process} done; process 0 writes the results to {args.out}/")
         return 0
     print(f"results written to {args.out}/ (metrics.json, table.md; one run folder per task)")
     return 0
+
+
+def _demo_config(args, base: str, task: str):
+    """The gin files and bindings of one demo task: ``--seed`` and the task are
+    bindings, so each run's operative config reproduces it."""
+    params = [*args.gin_param, *_seed_binding(args.seed), f"run_experiment.task = '{task}'"]
+    return [base, *args.gin], params
+
+
+def _task_in_process(args, base: str):
+    """``run_task`` for ``demo --jobs N``: each task's experiment runs as ``ivadjax
+    train`` in a process of its own, its output in ``OUT/TASK.log``. On one GPU the
+    processes share the card, each allowed ``0.9 / N`` of its memory
+    (``XLA_PYTHON_CLIENT_MEM_FRACTION``, unless set). The bindings are checked here
+    first, so that a bad one stops the demo before any process starts."""
+    import json
+    import subprocess
+
+    from ivadjax import _config
+
+    from ivadjax.pipeline._runs import run_dir_taken
+
+    for task in args.tasks:
+        _config.parse(*_demo_config(args, base, task))
+        where = os.path.join(args.out, task)
+        if not args.overwrite and (run_dir_taken(where) or os.path.exists(where + ".log")):
+            raise ValueError(f"{where!r} or its log holds an earlier run; choose another "
+                             "--out or pass --overwrite")
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / args.jobs:.3f}")
+
+    def run_task(task, out):
+        files, params = _demo_config(args, base, task)
+        cmd = [sys.executable, "-m", "ivadjax.cli", "train", files[0], "--out", out,
+               *(a for f in files[1:] for a in ("--gin", f)),
+               *(a for p in params for a in ("--gin-param", p))]
+        if args.overwrite:
+            cmd.append("--overwrite")
+        if args.mcap:
+            cmd += ["--mcap", str(args.mcap)]
+        if args.devices is not None:
+            cmd += ["--devices", str(args.devices)]
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        log = out.rstrip(os.sep) + ".log"
+        print(f"[{task}] running in a process of its own (its output: {log})", flush=True)
+        t0 = time.perf_counter()
+        with open(log, "w") as f:
+            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+        if rc != 0:
+            with open(log, errors="replace") as f:
+                lines = [ln for ln in f.read().splitlines() if ln.strip()]
+            said = [ln for ln in lines if ln.startswith("ivadjax: error: ")]
+            why = said[-1][len("ivadjax: error: "):] if said else (lines[-1] if lines else "")
+            raise ValueError(f"task {task} failed (exit status {rc}): {why[:500]} (log: {log})")
+        print(f"[{task}] done in {time.perf_counter() - t0:.1f} s", flush=True)
+        with open(os.path.join(out, "metrics.json")) as f:
+            return json.load(f)
+
+    return run_task
 
 
 def _cmd_train(args) -> int:
@@ -434,6 +500,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     d.add_argument("--tasks", nargs="+", default=["box_grasp", "pour"])
     d.add_argument("--overwrite", action="store_true", help="replace earlier results")
+    d.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="run the tasks N at a time, each in a process of its own (its "
+                   "output in OUT/TASK.log; on one GPU they share the card); default 1: "
+                   "in turn, in this process")
     d.add_argument("--mcap", type=int, default=0, metavar="N",
                    help="write N test episodes (round-robin over anomaly kinds) "
                    "with every method's per-frame outputs to RUN/mcap/episode_XXX.mcap")

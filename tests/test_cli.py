@@ -58,6 +58,29 @@ def test_demo_writes_results(demo_dir):
     assert (run / "log.txt").read_text().count("seconds per stage") == 1
 
 
+def _without_timing(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if not k.startswith("profile")}
+
+
+def test_demo_jobs_runs_tasks_in_processes_with_the_same_results(demo_dir, tmp_path):
+    """``--jobs 2`` runs each task as ``ivadjax train`` in a process of its own: the
+    same results as in this process, the task's output in OUT/TASK.log, and a second
+    run into the same folder refused before any process starts."""
+    out = tmp_path / "demo"
+    args = ["demo", "--quick", "--seed", "3", "--tasks", "box_grasp", "--jobs", "2",
+            "--out", str(out), *_gin(TINY)]
+    assert main(args) == 0
+    here = json.loads((demo_dir / "metrics.json").read_text())["box_grasp"]
+    there = json.loads((out / "metrics.json").read_text())["box_grasp"]
+    assert _without_timing(there) == _without_timing(here)
+    assert set(there) - set(_without_timing(there))  # the profile is there, not compared
+    assert (out / "table.md").read_text() == (demo_dir / "table.md").read_text()
+    assert "seconds per stage" in (out / "box_grasp.log").read_text()
+    log = (out / "box_grasp.log").read_text()
+    assert main(args) == 2
+    assert (out / "box_grasp.log").read_text() == log  # nothing lost
+
+
 def test_demo_refuses_to_overwrite(demo_dir):
     assert main(["demo", "--quick", "--tasks", "box_grasp", "--out", str(demo_dir),
                  *_gin(TINY)]) == 2
@@ -113,6 +136,11 @@ def test_train_runs_a_config(tmp_path, capsys):
     (["demo", "--compile-cache", "README.md"],
      "--compile-cache must be a folder, got the file 'README.md'"),
     (["demo", "--devices", "0"], "--devices must be >= 1, got 0"),
+    (["demo", "--jobs", "0"], "--jobs must be >= 1, got 0"),
+    (["demo", "--jobs", "2", "--gin-param", "train_gate.hiden = 3"], "bad gin configuration"),
+    (["demo", "--jobs", "2", "--tasks", "juggle"], "task juggle failed (exit status 2): "),
+    (["demo", "--jobs", "2", "--coordinator", "localhost:1", "--num-processes", "2",
+      "--process-id", "1", "--devices", "2"], "--jobs runs the tasks in processes of this host"),
     (["train", "experiments/moe/quick.gin", "--devices", "2"],
      "devices is 2, but only 1 cpu device(s) are available"),
     (["train", "experiments/patrol/base.gin", "--devices", "2"],

@@ -41,8 +41,36 @@ def test_mjx_chunk_size_is_one_of_few_sizes():
     for j in range(1, 700):
         c = _rollout.mjx_chunk_size(task, j, "cpu")
         assert c >= min(j, 256) and (c == 8 or c < 2 * j)  # never less than half used
-    # Accelerators: always the task's limit, whatever the batch.
-    assert {_rollout.mjx_chunk_size(task, j, "gpu") for j in (1, 9, 100, 5000)} == {task.spec.max_chunk}
+    # Accelerators: chunks of one size per rollout, multiples of a sixteenth of the
+    # limit, never above it, and enough of them for any pairing of episodes and twins.
+    limit = 4096
+    pour = sim.make_task("pour")
+    assert pour.spec.max_chunk == limit
+    granule = limit // _rollout.ACCEL_GRANULES
+    sizes = set()
+    for j in [1, 2, 9, 255, 256, 1000, 4095, 4096, 4097, 5436, 8191, 8192, 8193, 20000]:
+        c = _rollout.mjx_chunk_size(pour, j, "gpu")
+        sizes.add(c)
+        n = -(-j // (limit - 1))
+        assert c % granule == 0 and c <= limit, (j, c)
+        assert n * (c - 1) >= j, (j, c)  # room for a twin at every chunk's end
+        assert n * c - j < n * granule + n, (j, c)  # padding under a granule per chunk
+    assert mjx_sizes_bound(sizes, granule, limit)
+    # Episodes with and without twins fill exactly n chunks of that size.
+    rng = np.random.default_rng(0)
+    for episodes in (3000, 3636, 9000):
+        jobs_per_ep = rng.integers(1, 3, episodes)
+        job_start = np.concatenate([[0], np.cumsum(jobs_per_ep)])
+        j = int(job_start[-1])
+        chunks = _rollout._chunks(job_start, _rollout.mjx_chunk_size(pour, j, "gpu"))
+        assert len(chunks) == -(-j // (limit - 1)), (episodes, j, len(chunks))
+    # The experiment's pouring rollout (5,436 jobs): 2 chunks of 2,816, not 2 of 4,096.
+    assert _rollout.mjx_chunk_size(pour, 5436, "gpu") == 2816
+    assert _rollout.mjx_chunk_size(task, 40000, "gpu") == 20480  # box: 2 of 20,480
+
+
+def mjx_sizes_bound(sizes, granule, limit):
+    return all(c in range(granule, limit + 1, granule) for c in sizes)
 
 
 @pytest.fixture
@@ -112,12 +140,28 @@ def test_real_mjx_compiles_once_and_pads_bit_identically():
 
 
 def test_default_workers_is_sensible(monkeypatch):
+    monkeypatch.setattr(_render, "gl_renderer", lambda: "llvmpipe (LLVM 15.0.6, 256 bits)")
     monkeypatch.setattr(_render, "_cores", lambda: 2)
     assert _render.default_workers() == 1
     monkeypatch.setattr(_render, "_cores", lambda: 16)
     assert _render.default_workers() == 8
     monkeypatch.setattr(_render, "_cores", lambda: 4)
     assert _render.default_workers() == 4
+    # A GPU's renderer: one process (several contexts contend for the card).
+    monkeypatch.setattr(_render, "gl_renderer", lambda: "NVIDIA H200/PCIe/SSE2")
+    monkeypatch.setattr(_render, "_cores", lambda: 16)
+    assert _render.default_workers() == 1
+    monkeypatch.setattr(_render, "gl_renderer", lambda: "")  # no context: as software
+    assert _render.default_workers() == 8
+
+
+def test_gl_renderer_names_this_machines_renderer():
+    """The real query: this machine renders (MUJOCO_GL), so it names a renderer, and
+    the classification follows the software list."""
+    name = _render.gl_renderer()
+    assert name, "no OpenGL renderer found, but the render tests need one"
+    soft = any(s in name.lower() for s in _render.SOFTWARE_RENDERERS)
+    assert _render.hardware_renderer() is (not soft)
 
 
 def test_blocks_cover_every_episode_once():

@@ -25,7 +25,7 @@ import numpy as np
 
 from ivadjax.sim._model import load_model, model_path
 
-__all__ = ["render_frames", "default_workers"]
+__all__ = ["render_frames", "default_workers", "gl_renderer", "hardware_renderer"]
 
 #: At most this many renderer processes by default.
 MAX_DEFAULT_WORKERS = 8
@@ -37,11 +37,52 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+#: Substrings of ``GL_RENDERER`` that name a software renderer (Mesa's llvmpipe and
+#: softpipe, OSMesa's swrast).
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software")
+
+
+@functools.lru_cache(maxsize=None)
+def gl_renderer() -> str:
+    """The OpenGL renderer this process's contexts get (``GL_RENDERER``), or ``""``
+    when no context can be made; read once from a 16x16 context that is freed again."""
+    try:
+        ctx = mujoco.GLContext(16, 16)
+    except Exception:  # no OpenGL here: the caller renders nothing or fails itself
+        return ""
+    try:
+        ctx.make_current()
+        from OpenGL import GL
+
+        name = GL.glGetString(GL.GL_RENDERER)
+        return name.decode(errors="replace") if isinstance(name, bytes) else str(name or "")
+    except Exception:
+        return ""
+    finally:
+        ctx.free()
+
+
+def hardware_renderer() -> bool:
+    """Whether the frames are drawn by a GPU (``GL_RENDERER`` names no software
+    renderer)."""
+    name = gl_renderer().lower()
+    return bool(name) and not any(s in name for s in SOFTWARE_RENDERERS)
+
+
 def default_workers() -> int:
-    """Renderer processes used by default: 1 on machines of up to 2 cores (a software
-    renderer already spreads one frame over the cores there), else ``min(cores, 8)``."""
+    """Renderer processes used by default.
+
+    One where a GPU draws the frames: there, on an NVIDIA H200 with EGL, one process
+    rendered 15,136 frames/s of 64x64 and 8 processes 5,331 in all (their contexts
+    share the card; ``python benchmarks/sim.py --no-mjx --no-native --no-e2e --render
+    --render-workers 1,8,16``). One on machines of up to 2 cores, where a software
+    renderer already spreads one frame over the cores. Else, a software renderer on
+    more cores, ``min(cores, 8)``.
+    """
     cores = _cores()
-    return 1 if cores <= 2 else min(cores, MAX_DEFAULT_WORKERS)
+    if cores <= 2 or hardware_renderer():
+        return 1
+    return min(cores, MAX_DEFAULT_WORKERS)
 
 
 @functools.lru_cache(maxsize=None)

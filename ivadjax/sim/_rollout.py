@@ -199,15 +199,26 @@ def _round_up(n: int, m: int) -> int:
     return -(-n // m) * m
 
 
-def mjx_chunk_size(task: Task, num_jobs: int, platform: str) -> int:
-    """Default MJX jobs per simulator call: one compiled shape per task and platform.
+#: On an accelerator, chunk sizes are multiples of ``max_chunk // ACCEL_GRANULES``.
+ACCEL_GRANULES = 16
 
-    On an accelerator every chunk, the last one and a batch smaller than the limit
-    included, is padded to ``task.spec.max_chunk`` jobs: the padded jobs run in parallel
-    at little cost, while a new size would cost a new compilation (tens of seconds).
-    On CPU, where padded jobs cost their full time, a batch below the limit (256) runs
-    at the next power of two of at least 8 jobs, so any batch size compiles one of a
-    few sizes (8, 16, ..., 256) and wastes less than half of a chunk.
+
+def mjx_chunk_size(task: Task, num_jobs: int, platform: str) -> int:
+    """Default MJX jobs per simulator call: one compiled shape per rollout.
+
+    On an accelerator a rollout of ``J`` jobs runs in ``n = ceil(J / (max_chunk - 1))``
+    chunks of one size, ``C = ceil(J / n) + 1`` rounded up to a multiple of
+    ``max_chunk / 16`` and at most ``max_chunk`` (the ``+ 1`` because an episode and
+    its twin share a chunk, so a chunk can end one job short). The last chunk is
+    padded to ``C``, not compiled at a size of its own, and a batch below the limit is
+    not padded to the limit: where the card is already busy (pouring's contacts:
+    67,923 steps/s at 1,024 jobs on an NVIDIA H200, about 77,000 in chunks of 4,096)
+    padded jobs cost their full time. A task compiles at most 16 sizes, and an
+    experiment, whose splits go through one rollout (:func:`rollout_batches`), one.
+
+    On CPU, where padded jobs always cost their full time, a batch below the limit
+    (256) runs at the next power of two of at least 8 jobs, so any batch size compiles
+    one of a few sizes (8, 16, ..., 256) and wastes less than half of a chunk.
 
     Args:
         task: the task (its ``spec.max_chunk``).
@@ -217,9 +228,13 @@ def mjx_chunk_size(task: Task, num_jobs: int, platform: str) -> int:
     Returns:
         The chunk size ``C`` (jobs).
     """
+    num_jobs = max(1, int(num_jobs))
     if platform != "cpu":
-        return int(task.spec.max_chunk)
-    return int(min(_MJX_CPU_CHUNK, max(8, 1 << (max(1, num_jobs) - 1).bit_length())))
+        limit = int(task.spec.max_chunk)
+        granule = max(2, limit // ACCEL_GRANULES)
+        n = -(-num_jobs // max(1, limit - 1))  # chunks of at most limit - 1 jobs and a spare
+        return int(min(_round_up(-(-num_jobs // n) + 1, granule), limit))
+    return int(min(_MJX_CPU_CHUNK, max(8, 1 << (num_jobs - 1).bit_length())))
 
 
 def _pad(idx: np.ndarray, size: int) -> np.ndarray:
@@ -274,14 +289,15 @@ def rollout(
             (``task.segmentation_classes``); implies ``render``.
         chunk_size: jobs per simulator call (episodes plus twins); every call, the
             last one included, is padded to it. Default: a memory bound for the
-            native backend; for MJX the task's limit on an accelerator and the next
-            power of two (8 to 256) on CPU (:func:`mjx_chunk_size`), so one compiled
-            simulator serves batches of any size. Smaller bounds memory; the result
+            native backend; for MJX on an accelerator chunks of one size of at most
+            the task's limit, in sixteenths of it, and on CPU the next power of two
+            (8 to 256) (:func:`mjx_chunk_size`), so a few compiled simulators serve
+            batches of any size. Smaller bounds memory; the result
             depends on it only through float32 rounding.
         nthread: CPU threads of the native backend (default: all cores).
         render_workers: renderer processes for ``render`` (one OpenGL context each,
             episodes split between them); default ``_render.default_workers()``
-            (1 on machines of up to 2 cores, else up to 8). The frames are the same
+            (1 where a GPU renders or on machines of up to 2 cores, else up to 8). The frames are the same
             for any number.
         progress: show a progress bar over chunks.
         mesh: MJX only: split every chunk's jobs over this mesh's devices
@@ -326,13 +342,12 @@ def rollout_batches(
     ``rollout_batches(task, {name: (key, n, anomalies)})[name]`` holds the episodes of
     ``rollout(task, key, n, anomalies=anomalies)``: every episode is drawn from its own
     batch's key exactly as there. The batches share the simulator's chunks, so a small
-    batch does not occupy a chunk of its own: on an accelerator every chunk is padded
-    to ``task.spec.max_chunk`` jobs, and six batches of an experiment in separate calls
-    cost six chunks even when all their jobs fit in one or two. With the native
-    backend (its chunk size is fixed per task) the episodes are bit-identical to
-    separate calls; MJX on an accelerator runs the same compiled chunk either way;
-    MJX on the CPU sizes its chunks by the number of jobs, so there they agree with
-    separate calls up to float32 rounding.
+    batch does not occupy a chunk of its own: six batches of an experiment in
+    separate calls cost at least six padded chunks even when all their jobs fit in one
+    or two. With the native backend (its chunk size is fixed per task) the episodes
+    are bit-identical to separate calls; MJX sizes its chunks by the number of jobs
+    (:func:`mjx_chunk_size`), so there they agree with separate calls up to float32
+    rounding.
 
     Args:
         task: from :func:`~ivadjax.sim.make_task`.

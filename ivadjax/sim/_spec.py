@@ -68,7 +68,7 @@ class TaskSpec(NamedTuple):
         geom_classes: ``(model) -> [ngeom]`` int segmentation class per geom.
         xml: MJCF file, a name in ``ivadjax/sim/assets/`` or a path to a file.
         force_body: body that the plan's external force acts on.
-        max_chunk: MJX jobs per compiled call on an accelerator.
+        max_chunk: at most this many MJX jobs per compiled call on an accelerator.
         duration_jitter: default :attr:`Task.duration_jitter` of the task (0: every
             episode runs the nominal durations).
     """
