@@ -156,7 +156,8 @@ def main(argv=None) -> int:
     p.add_argument("--render", action="store_true", help="also time frame rendering (needs an OpenGL context)")
     p.add_argument("--compile-check", default=None,
                    help="comma-separated batch sizes: roll each out with MJX and print the time and the "
-                        "number of compiled simulator shapes (one per task and chunk size expected)")
+                        "number of compiled simulator shapes (one per task and chunk size expected; on an "
+                        "accelerator the default chunk size follows the batch, in sixteenths of max_chunk)")
     p.add_argument("--render-workers", default=None,
                    help="comma-separated renderer process counts (default: 1 and the default count)")
     p.add_argument("--render-episodes", type=int, default=64)

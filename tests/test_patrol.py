@@ -129,3 +129,18 @@ def test_study_end_to_end(tmp_path):
     for name in ("metrics.json", "table_same.md", "table_shifted.md", "table_settings.md",
                  "table_temporal.md", "table_search.md"):
         assert (tmp_path / "run" / name).is_file()
+
+
+def test_stopped_study_leaves_no_temporary_folder(tmp_path, monkeypatch):
+    """The study stopped in its first stage: no run folder, no temporary folder."""
+    import os
+
+    from ivadjax.pipeline import _patrol, run_patrol_study
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(_patrol, "_cached", stop)
+    with pytest.raises(KeyboardInterrupt):
+        run_patrol_study(str(tmp_path / "run"), sizes={"bank": 2, "validation": 9, "test": 9})
+    assert os.listdir(tmp_path) == []

@@ -394,3 +394,37 @@ def test_stage_classifier_trains_over_the_context_mesh():
         assert isinstance(a.sharding, NamedSharding) and a.sharding.mesh == mesh
         assert not isinstance(c.sharding, NamedSharding)
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-6)
+
+
+# ---- a run that stops leaves nothing behind -----------------------------------------
+
+
+def test_discard_on_error_removes_the_temporary_run_folder(tmp_path):
+    from ivadjax.pipeline import _runs
+
+    tmp = _runs.prepare_run_dir(str(tmp_path / "run"))
+    with pytest.raises(KeyboardInterrupt):
+        with _runs.discard_on_error(tmp):
+            open(os.path.join(tmp, "half.json"), "w").close()
+            raise KeyboardInterrupt
+    assert os.listdir(tmp_path) == []
+    tmp = _runs.prepare_run_dir(str(tmp_path / "run"))  # success: moved, nothing to remove
+    with _runs.discard_on_error(tmp):
+        open(os.path.join(tmp, "metrics.json"), "w").close()
+        _runs.finish_run_dir(tmp, str(tmp_path / "run"))
+    assert os.listdir(tmp_path) == ["run"] and os.listdir(tmp_path / "run") == ["metrics.json"]
+
+
+@pytest.mark.parametrize("error", [KeyboardInterrupt, RuntimeError])
+def test_stopped_experiment_leaves_no_temporary_folder(tmp_path, monkeypatch, error):
+    """``run_experiment`` stopped in its first stage (an interrupt or an error): no run
+    folder and no temporary folder beside it."""
+    from ivadjax.pipeline import _experiment
+
+    def stop(*args, **kwargs):
+        raise error("stopped")
+
+    monkeypatch.setattr(_experiment, "_prepare", stop)
+    with pytest.raises(error):
+        P.run_experiment(str(tmp_path / "run"), task="box_grasp")
+    assert os.listdir(tmp_path) == []

@@ -411,16 +411,17 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
                          f"{list(gate_tradeoff_thresholds)}")
     _check_gate_candidates(gate_candidates, gate_params, train_gate)
     tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
-    clock = _Clock()
-    prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
-                    backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
-                    backend=backend, fit_fns=fit_fns, clock=clock, log=log)
-    return _finish(prep, tmp, out_dir, gate_params=gate_params,
-                   gate_candidates=gate_candidates, window_candidates=window_candidates,
-                   tradeoff_scales=tradeoff_scales,
-                   gate_tradeoff_thresholds=gate_tradeoff_thresholds,
-                   expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
-                   clock=clock, log=log, mcap_episodes=mcap_episodes)
+    with _runs.discard_on_error(tmp):
+        clock = _Clock()
+        prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
+                        backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,
+                        backend=backend, fit_fns=fit_fns, clock=clock, log=log)
+        return _finish(prep, tmp, out_dir, gate_params=gate_params,
+                       gate_candidates=gate_candidates, window_candidates=window_candidates,
+                       tradeoff_scales=tradeoff_scales,
+                       gate_tradeoff_thresholds=gate_tradeoff_thresholds,
+                       expert_params=expert_params, fit_fns=fit_fns, train_gate=train_gate,
+                       clock=clock, log=log, mcap_episodes=mcap_episodes)
 
 
 def _check_gate_candidates(candidates: Optional[Mapping], gate_params: Optional[Mapping],

@@ -633,7 +633,8 @@ def run_patrol_study(
     from ivadjax import knn, sim
     from ivadjax._checks import check_int, check_positive_int
     from ivadjax.models import get_backbone
-    from ivadjax.pipeline._runs import finish_run_dir, prepare_run_dir, write_json
+    from ivadjax.pipeline._runs import (discard_on_error, finish_run_dir, prepare_run_dir,
+                                        write_json)
 
     sizes = dict(DEFAULT_PATROL_SIZES if sizes is None else sizes)
     for name in ("bank", "validation", "test"):
@@ -652,143 +653,144 @@ def run_patrol_study(
     if image_size % 32:
         raise ValueError(f"image_size must be a multiple of 32, got {image_size}")
     tmp = prepare_run_dir(out_dir, overwrite=overwrite)
-    fig_dir = os.path.join(tmp, "figures")
-    os.makedirs(fig_dir, exist_ok=True)
-    t_start = time.perf_counter()
+    with discard_on_error(tmp):
+        fig_dir = os.path.join(tmp, "figures")
+        os.makedirs(fig_dir, exist_ok=True)
+        t_start = time.perf_counter()
 
-    # 1. patrols (rendered once; with ``cache_dir``, once per sweep)
-    key = jax.random.key(seed)
-    grid = image_size // 16
-    eval_size = 4 * grid
-    names = sim.patrol_task("same", image_size=image_size, frame_every=frame_every).anomaly_names
-    timings: Dict[str, Any] = {"features": {}, "bank": {}, "scoring": {}, "search": {}}
-    t0 = time.perf_counter()
-    data, cached = _cached(cache_dir, "patrols", dict(seed=seed, sizes=sizes, image_size=image_size,
-                                                     frame_every=frame_every),
-                           lambda: _render_splits(key, sizes, image_size, frame_every, render_workers),
-                           log=log)
-    for d in data.values():  # masks at the study's evaluation size (not cached: cheap)
-        d["masks"] = _small_masks(d["full_masks"], eval_size)
-    n_patrols = {s_: int(d["patrol"].max()) + 1 if len(d["patrol"]) else 0 for s_, d in data.items()}
-    n_frames = sum(len(d["label"]) for d in data.values())
-    timings["render"] = time.perf_counter() - t0
-    log(f"patrols {'loaded from the cache' if cached else 'rendered'}: {n_frames} frames at "
-        f"{image_size}x{image_size} in {timings['render']:.1f} s")
-    for s in ("validation", "same", "shifted"):
-        d = data[s]
-        log(f"  {s}: {len(d['label'])} frames, {int(d['label'].sum())} show a hazard")
+        # 1. patrols (rendered once; with ``cache_dir``, once per sweep)
+        key = jax.random.key(seed)
+        grid = image_size // 16
+        eval_size = 4 * grid
+        names = sim.patrol_task("same", image_size=image_size, frame_every=frame_every).anomaly_names
+        timings: Dict[str, Any] = {"features": {}, "bank": {}, "scoring": {}, "search": {}}
+        t0 = time.perf_counter()
+        data, cached = _cached(cache_dir, "patrols", dict(seed=seed, sizes=sizes, image_size=image_size,
+                                                         frame_every=frame_every),
+                               lambda: _render_splits(key, sizes, image_size, frame_every, render_workers),
+                               log=log)
+        for d in data.values():  # masks at the study's evaluation size (not cached: cheap)
+            d["masks"] = _small_masks(d["full_masks"], eval_size)
+        n_patrols = {s_: int(d["patrol"].max()) + 1 if len(d["patrol"]) else 0 for s_, d in data.items()}
+        n_frames = sum(len(d["label"]) for d in data.values())
+        timings["render"] = time.perf_counter() - t0
+        log(f"patrols {'loaded from the cache' if cached else 'rendered'}: {n_frames} frames at "
+            f"{image_size}x{image_size} in {timings['render']:.1f} s")
+        for s in ("validation", "same", "shifted"):
+            d = data[s]
+            log(f"  {s}: {len(d['label'])} frames, {int(d['label'].sum())} show a hazard")
 
-    results, search, temporal, per_table = [], {}, {}, {"same": {}, "shifted": {}}
-    figure_paths = []
-    for bi, (bname, weights) in enumerate(backbones.items()):
-        t0 = time.perf_counter()
-        label = _label(bname, weights)
-        bb_key = _name_key(key, 100, bname)  # by name: a backbone's init does not depend on its position
-        feats, cached = _cached(
-            cache_dir, f"features_{bname}",
-            dict(seed=seed, sizes=sizes, image_size=image_size, frame_every=frame_every,
-                 backbone=bname, weights=_weights_id(weights)),
-            lambda: _extract_splits(get_backbone(bname, weights=weights, input_size=image_size,
-                                                 key=bb_key), data),
-            log=log)
-        feats = {s_: (f["patches"], f["global"]) for s_, f in feats.items()}
-        timings["features"][label] = time.perf_counter() - t0
-        log(f"{label}: features of {n_frames} frames {'loaded from the cache' if cached else 'computed'} "
-            f"in {timings['features'][label]:.1f} s")
-        t0 = time.perf_counter()
-        bank = knn.build_bank(*feats["bank"], coreset_ratio=coreset_ratio if patchcore else None,
-                              key=_name_key(key, 200, bname))
-        jax.block_until_ready(bank)
-        timings["bank"][label] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        rows = []
-        grid_settings = [("two_stage", k, r) for k in ks for r in refine]
-        if patchcore:
-            grid_settings.append(("patchcore", 1, 0))
-        for mode, k, r in grid_settings:
-            row = {"method": "PatchCore" if mode == "patchcore" else bname, "backbone": bname,
-                   "weights": "ImageNet" if weights == "imagenet" else ("random" if weights is None else "file"),
-                   "mode": mode, "k": k, "refine": r}
-            scored = {}
-            for s in ("validation", "same", "shifted"):
-                maps, scores = _score(bank, feats[s], k=k, refine=r, mode=mode, eval_size=eval_size)
-                scored[s] = (maps, scores)
-                row[s] = class_metrics(scores, maps, data[s], names)
-            row["_scored"] = scored
-            rows.append(row)
-            log(f"  {mode} k={k} MR={r}: val ROC {_f(row['validation']['all'].get('roc_auc'))} | same "
-                f"ROC {_f(row['same']['all'].get('roc_auc'))} PR {_f(row['same']['all'].get('pr_auc'))} | "
-                f"shifted ROC {_f(row['shifted']['all'].get('roc_auc'))} PR {_f(row['shifted']['all'].get('pr_auc'))}")
-        timings["scoring"][label] = time.perf_counter() - t0
-        # 4. selection on validation only
-        two = [r for r in rows if r["mode"] == "two_stage"]
-        best = max(two, key=lambda r: (r["validation"]["all"].get("roc_auc") or 0.0,
-                                       r["validation"]["all"].get("pr_auc") or 0.0))
-        best["selected"] = True
-        for cond in ("same", "shifted"):
-            per_table[cond][label] = best[cond]
-        # 5. temporal aggregation of the selected setting, thresholds from validation
-        temporal[label] = {"k": best["k"], "refine": best["refine"], "window": temporal_window,
-                           "same": {}, "shifted": {}}
-        for w in sorted({1, temporal_window}):
-            def agg(split):
-                s = best["_scored"][split][1]
-                return causal_mean(s.reshape(n_patrols[split], -1), w)
-            val_lab = data["validation"]["label"].reshape(n_patrols["validation"], -1)
-            thr = _f1_threshold(agg("validation").reshape(-1), val_lab.reshape(-1))
-            temporal[label][f"threshold_{w}"] = thr
-            for cond in ("same", "shifted"):
-                B = n_patrols[cond]
-                lab = data[cond]["label"].reshape(B, -1)
-                kinds = data[cond]["kind"].reshape(B, -1)[:, 0]
-                temporal[label][cond][str(w)] = _alarm_stats(agg(cond) >= thr, lab, kinds)
-        # 6. search time
-        t0 = time.perf_counter()
-        search[label] = dict(_time_search(bank, feats["same"], k=10 if 10 in ks else ks[0], n=timing_images),
-                             bank_images=bank.num_images, patches_per_image=bank.patches_per_image,
-                             channels=bank.channels)
-        timings["search"][label] = time.perf_counter() - t0
-        # 7. Fig. 3 style figures for the first backbone's selected setting
-        if bi == 0 and figures > 0:
+        results, search, temporal, per_table = [], {}, {}, {"same": {}, "shifted": {}}
+        figure_paths = []
+        for bi, (bname, weights) in enumerate(backbones.items()):
             t0 = time.perf_counter()
-            figure_paths = _write_figures(fig_dir, best, data, feats, bank, names, figures,
-                                          temporal[label]["threshold_1"], bname)
-            timings["figures"] = time.perf_counter() - t0
-        for r in rows:
-            r.pop("_scored")
-        results += rows
-        log(f"  selected on validation: k={best['k']} MR={best['refine']}; search "
-            f"{search[label]['exact_whole_bank']:.2f} ms exact vs {search[label]['two_stage']:.2f} ms two-stage")
+            label = _label(bname, weights)
+            bb_key = _name_key(key, 100, bname)  # by name: a backbone's init does not depend on its position
+            feats, cached = _cached(
+                cache_dir, f"features_{bname}",
+                dict(seed=seed, sizes=sizes, image_size=image_size, frame_every=frame_every,
+                     backbone=bname, weights=_weights_id(weights)),
+                lambda: _extract_splits(get_backbone(bname, weights=weights, input_size=image_size,
+                                                     key=bb_key), data),
+                log=log)
+            feats = {s_: (f["patches"], f["global"]) for s_, f in feats.items()}
+            timings["features"][label] = time.perf_counter() - t0
+            log(f"{label}: features of {n_frames} frames {'loaded from the cache' if cached else 'computed'} "
+                f"in {timings['features'][label]:.1f} s")
+            t0 = time.perf_counter()
+            bank = knn.build_bank(*feats["bank"], coreset_ratio=coreset_ratio if patchcore else None,
+                                  key=_name_key(key, 200, bname))
+            jax.block_until_ready(bank)
+            timings["bank"][label] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            rows = []
+            grid_settings = [("two_stage", k, r) for k in ks for r in refine]
+            if patchcore:
+                grid_settings.append(("patchcore", 1, 0))
+            for mode, k, r in grid_settings:
+                row = {"method": "PatchCore" if mode == "patchcore" else bname, "backbone": bname,
+                       "weights": "ImageNet" if weights == "imagenet" else ("random" if weights is None else "file"),
+                       "mode": mode, "k": k, "refine": r}
+                scored = {}
+                for s in ("validation", "same", "shifted"):
+                    maps, scores = _score(bank, feats[s], k=k, refine=r, mode=mode, eval_size=eval_size)
+                    scored[s] = (maps, scores)
+                    row[s] = class_metrics(scores, maps, data[s], names)
+                row["_scored"] = scored
+                rows.append(row)
+                log(f"  {mode} k={k} MR={r}: val ROC {_f(row['validation']['all'].get('roc_auc'))} | same "
+                    f"ROC {_f(row['same']['all'].get('roc_auc'))} PR {_f(row['same']['all'].get('pr_auc'))} | "
+                    f"shifted ROC {_f(row['shifted']['all'].get('roc_auc'))} PR {_f(row['shifted']['all'].get('pr_auc'))}")
+            timings["scoring"][label] = time.perf_counter() - t0
+            # 4. selection on validation only
+            two = [r for r in rows if r["mode"] == "two_stage"]
+            best = max(two, key=lambda r: (r["validation"]["all"].get("roc_auc") or 0.0,
+                                           r["validation"]["all"].get("pr_auc") or 0.0))
+            best["selected"] = True
+            for cond in ("same", "shifted"):
+                per_table[cond][label] = best[cond]
+            # 5. temporal aggregation of the selected setting, thresholds from validation
+            temporal[label] = {"k": best["k"], "refine": best["refine"], "window": temporal_window,
+                               "same": {}, "shifted": {}}
+            for w in sorted({1, temporal_window}):
+                def agg(split):
+                    s = best["_scored"][split][1]
+                    return causal_mean(s.reshape(n_patrols[split], -1), w)
+                val_lab = data["validation"]["label"].reshape(n_patrols["validation"], -1)
+                thr = _f1_threshold(agg("validation").reshape(-1), val_lab.reshape(-1))
+                temporal[label][f"threshold_{w}"] = thr
+                for cond in ("same", "shifted"):
+                    B = n_patrols[cond]
+                    lab = data[cond]["label"].reshape(B, -1)
+                    kinds = data[cond]["kind"].reshape(B, -1)[:, 0]
+                    temporal[label][cond][str(w)] = _alarm_stats(agg(cond) >= thr, lab, kinds)
+            # 6. search time
+            t0 = time.perf_counter()
+            search[label] = dict(_time_search(bank, feats["same"], k=10 if 10 in ks else ks[0], n=timing_images),
+                                 bank_images=bank.num_images, patches_per_image=bank.patches_per_image,
+                                 channels=bank.channels)
+            timings["search"][label] = time.perf_counter() - t0
+            # 7. Fig. 3 style figures for the first backbone's selected setting
+            if bi == 0 and figures > 0:
+                t0 = time.perf_counter()
+                figure_paths = _write_figures(fig_dir, best, data, feats, bank, names, figures,
+                                              temporal[label]["threshold_1"], bname)
+                timings["figures"] = time.perf_counter() - t0
+            for r in rows:
+                r.pop("_scored")
+            results += rows
+            log(f"  selected on validation: k={best['k']} MR={best['refine']}; search "
+                f"{search[label]['exact_whole_bank']:.2f} ms exact vs {search[label]['two_stage']:.2f} ms two-stage")
 
-    device = device_name()
-    tables = {
-        "table_same.md": _class_table(per_table["same"], names,
-                                      "Image ROC AUC and patch PR AUC per hazard, test in the bank's building (cf. seed 001, Table 2); each backbone at its setting selected on validation."),
-        "table_shifted.md": _class_table(per_table["shifted"], names,
-                                         "The same under other lighting with furniture moved (cf. Table 3)."),
-        "table_settings.md": _settings_table(results),
-        "table_temporal.md": _temporal_table(temporal, temporal_window),
-        "table_search.md": _search_table(search, device),
-    }
-    for name, text in tables.items():
-        with open(os.path.join(tmp, name), "w") as f:
-            f.write(text)
-    metrics = {
-        "seed": seed, "sizes": sizes, "image_size": image_size, "frame_every": frame_every,
-        "frames": {s: int(len(d["label"])) for s, d in data.items()},
-        "hazard_frames": {s: int(d["label"].sum()) for s, d in data.items()},
-        "eval_size": eval_size, "ks": list(ks), "refine": list(refine),
-        "coreset_ratio": coreset_ratio if patchcore else None,
-        "settings": results, "temporal": temporal, "search_ms_per_image": search,
-        "device": device, "figures": [os.path.relpath(p, tmp) for p in figure_paths],
-        "timings_s": timings, "cache_dir": cache_dir is not None,
-        "wall_s": time.perf_counter() - t_start,
-    }
-    write_json(os.path.join(tmp, "metrics.json"), metrics)
-    write_json(os.path.join(tmp, "run.json"), {"experiment": "patrol", "task": "patrol",
-                                               "conditions": ["same", "shifted"],
-                                               "backbones": {b: w for b, w in backbones.items()}})
-    finish_run_dir(tmp, out_dir)
+        device = device_name()
+        tables = {
+            "table_same.md": _class_table(per_table["same"], names,
+                                          "Image ROC AUC and patch PR AUC per hazard, test in the bank's building (cf. seed 001, Table 2); each backbone at its setting selected on validation."),
+            "table_shifted.md": _class_table(per_table["shifted"], names,
+                                             "The same under other lighting with furniture moved (cf. Table 3)."),
+            "table_settings.md": _settings_table(results),
+            "table_temporal.md": _temporal_table(temporal, temporal_window),
+            "table_search.md": _search_table(search, device),
+        }
+        for name, text in tables.items():
+            with open(os.path.join(tmp, name), "w") as f:
+                f.write(text)
+        metrics = {
+            "seed": seed, "sizes": sizes, "image_size": image_size, "frame_every": frame_every,
+            "frames": {s: int(len(d["label"])) for s, d in data.items()},
+            "hazard_frames": {s: int(d["label"].sum()) for s, d in data.items()},
+            "eval_size": eval_size, "ks": list(ks), "refine": list(refine),
+            "coreset_ratio": coreset_ratio if patchcore else None,
+            "settings": results, "temporal": temporal, "search_ms_per_image": search,
+            "device": device, "figures": [os.path.relpath(p, tmp) for p in figure_paths],
+            "timings_s": timings, "cache_dir": cache_dir is not None,
+            "wall_s": time.perf_counter() - t_start,
+        }
+        write_json(os.path.join(tmp, "metrics.json"), metrics)
+        write_json(os.path.join(tmp, "run.json"), {"experiment": "patrol", "task": "patrol",
+                                                   "conditions": ["same", "shifted"],
+                                                   "backbones": {b: w for b, w in backbones.items()}})
+        finish_run_dir(tmp, out_dir)
     log(tables["table_settings.md"])
     log(tables["table_temporal.md"])
     log(tables["table_search.md"])

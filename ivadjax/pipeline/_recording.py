@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import time
 from typing import Callable, Mapping, Optional, Sequence, Union
 
@@ -421,7 +420,7 @@ def run_recording_experiment(
         t0 = now
         log(f"[{task}] {stage}: {seconds[stage]:.1f} s")
 
-    try:
+    with _runs.discard_on_error(tmp):
         # -- 1. the recording
         if simulate is not None:
             if recording is None:
@@ -502,11 +501,8 @@ def run_recording_experiment(
                                         method_outputs(fused, window=window), mcap_episodes)
             metrics["mcap"] = [os.path.relpath(p, tmp) for p in paths]
         lap("writing")
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    metrics["profile_seconds"] = dict(seconds)
-    table = _runs.write_results(tmp, task, metrics, fused["preds"])
-    _runs.finish_run_dir(tmp, out_dir)
+        metrics["profile_seconds"] = dict(seconds)
+        table = _runs.write_results(tmp, task, metrics, fused["preds"])
+        _runs.finish_run_dir(tmp, out_dir)
     log(table)
     return metrics

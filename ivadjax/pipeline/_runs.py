@@ -21,6 +21,7 @@ replaced unless ``overwrite=True``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -105,7 +106,8 @@ def check_out_dir(out_dir: str, overwrite: bool, *, name: str = "out_dir") -> st
 
 
 def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
-    """A fresh temporary folder beside ``out_dir`` to write a run into.
+    """A fresh temporary folder beside ``out_dir`` to write a run into (write it inside
+    :func:`discard_on_error`, then move it with :func:`finish_run_dir`).
 
     Raises:
         ValueError: ``out_dir`` is a file, or exists and is not empty and ``overwrite``
@@ -115,6 +117,18 @@ def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
     return tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(out_dir)}.tmp-")
+
+
+@contextlib.contextmanager
+def discard_on_error(tmp: str):
+    """Removes the temporary run folder ``tmp`` when the block raises (an interrupt
+    included), then raises again: a run that stops leaves neither a half-written run
+    nor its temporary folder. After :func:`finish_run_dir` there is nothing to remove."""
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def finish_run_dir(tmp: str, out_dir: str) -> str:
