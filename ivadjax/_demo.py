@@ -36,7 +36,10 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
         tasks: the tasks to run.
         overwrite: replace existing results.
         jobs: how many ``run_task`` calls run at the same time (threads that wait on
-            them; 1: in turn). Every task runs to its end before an error is raised.
+            them; 1: in turn), so with ``jobs > 1`` ``run_task`` must be safe to call
+            from several threads: the command line's runs each task in a process of
+            its own (the in-process run is not, gin's configuration is global).
+            Every task runs to its end before an error is raised.
 
     Returns:
         ``{task: metrics}``.
@@ -46,6 +49,10 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
 
     if not tasks:
         raise ValueError("tasks must name at least one task")
+    repeated = sorted({t for t in tasks if list(tasks).count(t) > 1})
+    if repeated:
+        raise ValueError(f"tasks names {repeated} more than once; each task is one run "
+                         "folder")
     combined = os.path.join(out_dir, "metrics.json")
     if has_results(out_dir) and not overwrite:
         raise ValueError(f"{out_dir!r} holds earlier demo results; choose another --out or "

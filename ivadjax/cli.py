@@ -223,8 +223,9 @@ def _demo_config(args, base: str, task: str):
 
 def _task_in_process(args, base: str):
     """``run_task`` for ``demo --jobs N``: each task's experiment runs as ``ivadjax
-    train`` in a process of its own, its output in ``OUT/TASK.log``. On one GPU the
-    processes share the card, each allowed ``0.9 / N`` of its memory
+    train`` in a process of its own, its output in ``OUT/TASK.log``. Every process
+    sees the same devices (nothing places tasks on separate cards): on one GPU they
+    share it, each allowed ``0.9 / min(N, tasks)`` of its memory
     (``XLA_PYTHON_CLIENT_MEM_FRACTION``, unless set). The bindings are checked here
     first, so that a bad one stops the demo before any process starts."""
     import json
@@ -241,7 +242,8 @@ def _task_in_process(args, base: str):
             raise ValueError(f"{where!r} or its log holds an earlier run; choose another "
                              "--out or pass --overwrite")
     env = dict(os.environ)
-    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / args.jobs:.3f}")
+    at_once = min(args.jobs, len(args.tasks))
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / at_once:.3f}")
 
     def run_task(task, out):
         files, params = _demo_config(args, base, task)

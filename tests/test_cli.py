@@ -81,6 +81,17 @@ def test_demo_jobs_runs_tasks_in_processes_with_the_same_results(demo_dir, tmp_p
     assert (out / "box_grasp.log").read_text() == log  # nothing lost
 
 
+def test_demo_jobs_checks_bindings_before_any_process(tmp_path, capsys):
+    """A bad binding with ``--jobs`` stops the demo in this process: no task process
+    starts (no log, no relayed failure)."""
+    out = tmp_path / "demo"
+    assert main(["demo", "--jobs", "2", "--out", str(out), "--gin-param",
+                 "train_gate.hiden = 3"]) == 2
+    err = capsys.readouterr().err
+    assert "bad gin configuration" in err and "failed (exit status" not in err
+    assert not out.exists() or not any(p.suffix == ".log" for p in out.iterdir())
+
+
 def test_demo_refuses_to_overwrite(demo_dir):
     assert main(["demo", "--quick", "--tasks", "box_grasp", "--out", str(demo_dir),
                  *_gin(TINY)]) == 2
@@ -137,6 +148,7 @@ def test_train_runs_a_config(tmp_path, capsys):
      "--compile-cache must be a folder, got the file 'README.md'"),
     (["demo", "--devices", "0"], "--devices must be >= 1, got 0"),
     (["demo", "--jobs", "0"], "--jobs must be >= 1, got 0"),
+    (["demo", "--tasks", "pour", "pour"], "tasks names ['pour'] more than once"),
     (["demo", "--jobs", "2", "--gin-param", "train_gate.hiden = 3"], "bad gin configuration"),
     (["demo", "--jobs", "2", "--tasks", "juggle"], "task juggle failed (exit status 2): "),
     (["demo", "--jobs", "2", "--coordinator", "localhost:1", "--num-processes", "2",

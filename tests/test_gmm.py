@@ -484,3 +484,21 @@ def test_a_fit_left_with_nan_parameters_is_an_error(reg_covar, scale):
     # under a transformation the check stays out of the way (no host sync in the trace)
     traced = jax.jit(lambda r: G.fit_gmm(x, 1, key=jax.random.key(0), reg_covar=r).means)(reg_covar)
     assert traced.shape == (1, 2)
+
+
+def test_fit_detector_refuses_non_finite_thresholds(monkeypatch):
+    """The last guard of ``fit_gmr_detector``: thresholds that came out NaN or inf (a
+    regression covariance singular at some training frames) stop the fit with a
+    ValueError naming the cure, instead of a detector that never alarms. The EM's own
+    guard catches the singular inputs that are easy to build, so the thresholds are
+    made non-finite here."""
+    from ivadjax.gmm import _detector
+
+    x_in, x_out = _contact_demo(1, 200)
+    mods = {"force": [0, 1], "distance": [2]}
+    for bad in (jnp.nan, jnp.inf):
+        monkeypatch.setattr(_detector, "_thresholds",
+                            lambda dist, comp, w, q, k, bad=bad: jnp.full((2, k), bad))
+        with pytest.raises(ValueError, match="NaN/inf thresholds.*raise reg_covar"):
+            G.fit_gmr_detector(x_in, x_out, modalities=mods, num_components=3,
+                               key=jax.random.key(0))

@@ -428,3 +428,30 @@ def test_stopped_experiment_leaves_no_temporary_folder(tmp_path, monkeypatch, er
     with pytest.raises(error):
         P.run_experiment(str(tmp_path / "run"), task="box_grasp")
     assert os.listdir(tmp_path) == []
+
+
+def test_replacing_a_run_interrupted_between_the_moves_keeps_the_old_run(tmp_path, monkeypatch):
+    """``finish_run_dir`` with an old run: when moving the new run into place fails (or
+    is interrupted), the old run is put back and, inside ``discard_on_error``, the new
+    temporary folder removed: ``DIR`` holds the old run, nothing else is left."""
+    from ivadjax.pipeline import _runs
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text("old")
+    tmp = _runs.prepare_run_dir(str(out), overwrite=True)
+    open(os.path.join(tmp, "metrics.json"), "w").write("new")
+    real, calls = os.rename, []
+
+    def rename(src, dst):
+        calls.append(src)
+        if len(calls) == 2:  # the new run's move into place
+            raise KeyboardInterrupt
+        real(src, dst)
+
+    monkeypatch.setattr(_runs.os, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        with _runs.discard_on_error(tmp):
+            _runs.finish_run_dir(tmp, str(out))
+    assert os.listdir(tmp_path) == ["run"]
+    assert (out / "metrics.json").read_text() == "old"

@@ -54,7 +54,7 @@ def test_mjx_chunk_size_is_one_of_few_sizes():
         n = -(-j // (limit - 1))
         assert c % granule == 0 and c <= limit, (j, c)
         assert n * (c - 1) >= j, (j, c)  # room for a twin at every chunk's end
-        assert n * c - j < n * granule + n, (j, c)  # padding under a granule per chunk
+        assert n * c - j <= n * (granule + 1), (j, c)  # a granule and a job per chunk at most
     assert mjx_sizes_bound(sizes, granule, limit)
     # Episodes with and without twins fill exactly n chunks of that size.
     rng = np.random.default_rng(0)
@@ -156,12 +156,17 @@ def test_default_workers_is_sensible(monkeypatch):
 
 
 def test_gl_renderer_names_this_machines_renderer():
-    """The real query: this machine renders (MUJOCO_GL), so it names a renderer, and
-    the classification follows the software list."""
+    """The real query (the names' classification is tested above): this machine
+    renders (MUJOCO_GL), so OpenGL names its renderer, and the query freed its
+    context, so a renderer still works after it."""
     name = _render.gl_renderer()
     assert name, "no OpenGL renderer found, but the render tests need one"
-    soft = any(s in name.lower() for s in _render.SOFTWARE_RENDERERS)
-    assert _render.hardware_renderer() is (not soft)
+    task = sim.make_task("box_grasp")
+    model = load_model(task.spec.xml)
+    qpos = np.tile(np.asarray(model.qpos0, np.float32), (1, 2, 1))
+    mocap = np.zeros((1, model.nmocap, 3), np.float32)
+    rgb, _ = _render.render_frames(task, qpos, mocap, workers=1)
+    assert rgb.shape[:2] == (1, 2) and rgb.any()
 
 
 def test_blocks_cover_every_episode_once():

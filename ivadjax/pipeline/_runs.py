@@ -132,15 +132,27 @@ def discard_on_error(tmp: str):
 
 
 def finish_run_dir(tmp: str, out_dir: str) -> str:
-    """Moves a completed temporary run folder to ``out_dir`` (replacing an old one)."""
+    """Moves a completed temporary run folder to ``out_dir`` (replacing an old one).
+
+    An old run is moved aside first and removed once the new one is in place; if the
+    move of the new one fails or is interrupted, the old one is put back, so
+    ``out_dir`` holds either the old run or the new one.
+    """
     out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir):
-        old = tempfile.mkdtemp(dir=os.path.dirname(out_dir), prefix=".old-")
-        os.rename(out_dir, os.path.join(old, "run"))
+    if not os.path.exists(out_dir):
         os.rename(tmp, out_dir)
+        return out_dir
+    old = tempfile.mkdtemp(dir=os.path.dirname(out_dir), prefix=".old-")
+    aside = os.path.join(old, "run")
+    try:
+        os.rename(out_dir, aside)
+        os.rename(tmp, out_dir)
+    except BaseException:
+        if os.path.exists(aside) and not os.path.exists(out_dir):
+            os.rename(aside, out_dir)
         shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, out_dir)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
     return out_dir
 
 

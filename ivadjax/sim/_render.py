@@ -37,9 +37,11 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-#: Substrings of ``GL_RENDERER`` that name a software renderer (Mesa's llvmpipe and
-#: softpipe, OSMesa's swrast).
-SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software")
+#: Substrings of ``GL_RENDERER`` (lower case) that name a software renderer: Mesa's
+#: llvmpipe and softpipe, OSMesa's swrast and "Mesa OffScreen", SwiftShader,
+#: Windows' "Microsoft Basic Render Driver".
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast", "software", "offscreen",
+                      "swiftshader", "basic render")
 
 
 @functools.lru_cache(maxsize=None)

@@ -213,8 +213,9 @@ def mjx_chunk_size(task: Task, num_jobs: int, platform: str) -> int:
     padded to ``C``, not compiled at a size of its own, and a batch below the limit is
     not padded to the limit: where the card is already busy (pouring's contacts:
     67,923 steps/s at 1,024 jobs on an NVIDIA H200, about 77,000 in chunks of 4,096)
-    padded jobs cost their full time. A task compiles at most 16 sizes, and an
-    experiment, whose splits go through one rollout (:func:`rollout_batches`), one.
+    padded jobs cost their full time. A task compiles at most about 16 sizes (16 where
+    ``max_chunk`` is a multiple of 16), and an experiment, whose splits go through one
+    rollout (:func:`rollout_batches`), one.
 
     On CPU, where padded jobs always cost their full time, a batch below the limit
     (256) runs at the next power of two of at least 8 jobs, so any batch size compiles
