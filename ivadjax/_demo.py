@@ -44,6 +44,7 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
     Returns:
         ``{task: metrics}``.
     """
+    from ivadjax._checks import check_positive_int
     from ivadjax.pipeline import table_markdown
     from ivadjax.pipeline._runs import write_json
 
@@ -57,9 +58,7 @@ def run_demo(out_dir: str, run_task: Callable[[str, str], dict],
     if has_results(out_dir) and not overwrite:
         raise ValueError(f"{out_dir!r} holds earlier demo results; choose another --out or "
                          "pass --overwrite")
-    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
-        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
-    if jobs == 1:
+    if check_positive_int("jobs", jobs) == 1:
         results = {t: run_task(t, os.path.join(out_dir, t)) for t in tasks}
     else:
         with concurrent.futures.ThreadPoolExecutor(min(jobs, len(tasks))) as pool:

@@ -21,6 +21,10 @@ from typing import Optional
 
 __all__ = ["main"]
 
+#: How the command line starts its one-line errors (``demo --jobs`` reads a task
+#: process's from its log).
+_ERROR = "ivadjax: error: "
+
 
 def _add_compile_cache(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile-cache", default=os.environ.get("IVADJAX_COMPILE_CACHE") or None,
@@ -265,8 +269,8 @@ def _task_in_process(args, base: str):
         if rc != 0:
             with open(log, errors="replace") as f:
                 lines = [ln for ln in f.read().splitlines() if ln.strip()]
-            said = [ln for ln in lines if ln.startswith("ivadjax: error: ")]
-            why = said[-1][len("ivadjax: error: "):] if said else (lines[-1] if lines else "")
+            said = [ln for ln in lines if ln.startswith(_ERROR)]
+            why = said[-1][len(_ERROR):] if said else (lines[-1] if lines else "")
             raise ValueError(f"task {task} failed (exit status {rc}): {why[:500]} (log: {log})")
         print(f"[{task}] done in {time.perf_counter() - t0:.1f} s", flush=True)
         with open(os.path.join(out, "metrics.json")) as f:
@@ -638,7 +642,7 @@ def main(argv=None) -> int:
         # configured call: the first part is the message
         msg = "\n".join(line for line in str(err).splitlines()
                         if not line.lstrip().startswith("In call to configurable"))
-        print(f"ivadjax: error: {msg}", file=sys.stderr)
+        print(f"{_ERROR}{msg}", file=sys.stderr)
         return 2
 
 

@@ -317,12 +317,11 @@ def rollout(
         ValueError: unknown anomaly or backend names, or invalid arguments.
     """
     num_episodes = check_positive_int("num_episodes", num_episodes)
-    options = _check_options(task, chunk_size, nthread, render_workers)
-    backend = resolve_backend(backend)
-    draws = _draws(task, key, num_episodes, anomalies)
-    return _on_device(_simulate(task, *draws, backend=backend, render=render,
-                                segmentation=segmentation, progress=progress, mesh=mesh,
-                                **options))
+    return rollout_batches(task, {"episodes": (key, num_episodes, anomalies)},
+                           backend=backend, render=render, segmentation=segmentation,
+                           chunk_size=chunk_size, nthread=nthread,
+                           render_workers=render_workers, progress=progress,
+                           mesh=mesh)["episodes"]
 
 
 def rollout_batches(
@@ -341,8 +340,8 @@ def rollout_batches(
     """Several batches of episodes of one task through one simulation.
 
     ``rollout_batches(task, {name: (key, n, anomalies)})[name]`` holds the episodes of
-    ``rollout(task, key, n, anomalies=anomalies)``: every episode is drawn from its own
-    batch's key exactly as there. The batches share the simulator's chunks, so a small
+    ``rollout(task, key, n, anomalies=anomalies)`` (which is this function with one
+    batch): every episode is drawn from its own batch's key exactly as there. The batches share the simulator's chunks, so a small
     batch does not occupy a chunk of its own: six batches of an experiment in
     separate calls cost at least six padded chunks even when all their jobs fit in one
     or two. With the native backend (its chunk size is fixed per task) the episodes
