@@ -7,6 +7,7 @@ Run from the repository root:
     python benchmarks/knn.py --torch-sweep   # exact search and two-stage scoring vs PyTorch,
                                              # banks of 10k .. 10M patches, on the default device
     python benchmarks/knn.py --breakdown     # where the two-stage time per image goes
+    python benchmarks/knn.py --search-breakdown   # where the exact search's time goes
     python benchmarks/knn.py --memory --queries 16384 --bank 1000000
                                              # the compiled search's temporaries (not run)
 
@@ -384,7 +385,9 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
     names = ("stream scorer call", "its compiled step", "two-stage patch scores",
              "stage 1 (global similarity + top-k)", "stage 1 + gather + similarity GEMM",
              "patch top-k, block maxima (tile_top_k)", "patch top-k, lax.top_k",
-             "box filter", "empty compiled call")
+             "box filter", "empty compiled call",
+             "two-stage patch scores, plain lax.top_k", "stage 1 with plain lax.top_k",
+             "torch: two-stage map (torch_two_stage)")
     print(f"{'part':<40s}" + "".join(f"{f'{n:,} images':>16s}" for n in images))
     cols = []
     for n in images:
@@ -404,13 +407,108 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
         plain = jax.jit(lambda s: lax.top_k(s, k))
         box = jax.jit(lambda m: box_filter(m, 3))
         empty = jax.jit(lambda x: x + 1)
+
+        def stage1_plain_fn(bg, g):
+            return lax.top_k(jnp.dot(bg, _l2n(g), precision=lax.Precision.HIGHEST), top_images)[1]
+
+        stage1_plain = jax.jit(stage1_plain_fn)
+        scores_plain = jax.jit(lambda bp, bg, q, g: 1.0 - jnp.mean(lax.top_k(
+            _candidate_similarities(bp, stage1_plain_fn(bg, g), q), k)[0], axis=-1))
         sync = jax.block_until_ready
         calls = (lambda: scorer(q, g), lambda: scorer.step(bank, q, g), lambda: scores(bp, bg, q, g),
                  lambda: stage1(bg, g), lambda: gathered(bp, bg, q, g), lambda: blocks(s),
-                 lambda: plain(s), lambda: box(m), lambda: empty(g))
-        cols.append([_time_calls(f, sync, repeats) * 1e3 for f in calls])
+                 lambda: plain(s), lambda: box(m), lambda: empty(g),
+                 lambda: scores_plain(bp, bg, q, g), lambda: stage1_plain(bg, g))
+        col = [_time_calls(f, sync, repeats) * 1e3 for f in calls]
+        if torch is not None:
+            tdev = _torch_device()
+            with torch.inference_mode():
+                tbp, tbg, tq, tg = (torch.from_dlpack(a) for a in (bp, bg, q, g))
+                col.append(_time_calls(lambda: torch_two_stage(tbp, tbg, tq, tg, k, top_images, 3,
+                                                               (side, side)),
+                                       lambda _o: _torch_sync(tdev), repeats) * 1e3)
+        else:
+            col.append(float("nan"))
+        cols.append(col)
     for i, name in enumerate(names):
         print(f"{name:<40s}" + "".join(f"{col[i]:16.3f}" for col in cols))
+
+
+def search_breakdown(c: int, k: int, queries: int, repeats: int, sizes) -> None:
+    """Milliseconds of each part of the exact search of ``queries`` rows, banks of ``sizes``.
+
+    Each part is its own compiled function on arrays already on the device, best of
+    ``repeats`` synchronised calls; the same parts in PyTorch where it is importable.
+    """
+    from jax import lax
+
+    from ivadjax.knn import _search
+
+    if torch is not None:
+        tdev = _torch_device()
+        torch.backends.cuda.matmul.allow_tf32 = False
+        tsync = lambda _out: _torch_sync(tdev)  # noqa: E731
+    print(f"\nexact search, parts timed alone ({queries} queries x C={c}, k={k}; "
+          f"{jax.devices()[0].device_kind}; best of {repeats}, ms)")
+    gemm = jax.jit(lambda a, b: lax.dot_general(a, b, (((1,), (1,)), ((), ())),
+                                                precision=_search.EXACT))
+    gemm_topk = jax.jit(lambda a, b: lax.top_k(lax.dot_general(
+        a, b, (((1,), (1,)), ((), ())), precision=_search.EXACT), k))
+    plain = jax.jit(lambda s: lax.top_k(s, k))
+    blocks = jax.jit(lambda s: _search.tile_top_k(s, k))
+    empty = jax.jit(lambda x: x + 1)
+    rows = {}
+    for m in sizes:
+        kk = jax.random.split(jax.random.fold_in(jax.random.key(5), m), 2)
+        keys = _l2n(jax.random.normal(kk[0], (m, c), jnp.float32))
+        q = _l2n(jax.random.normal(kk[1], (queries, c), jnp.float32))
+        qc, mc = K.default_chunks(queries, m, c)
+        core = jax.jit(lambda a, b, norm: _search.knn_core(a, b, k, chunk_size=mc, query_chunk=qc,
+                                                           normalized=norm), static_argnums=2)
+        s = jax.block_until_ready(gemm(q, keys))
+        sync = jax.block_until_ready
+        parts = {
+            "public knn (checks, finite flag)": lambda: K.knn(q, keys, k),
+            "compiled search (_knn_jit)": lambda: _search._knn_jit(q, keys, k=k, chunk_size=mc,
+                                                                   query_chunk=qc),
+            "knn_core, normalising": lambda: core(q, keys, False),
+            "knn_core, inputs unit-norm": lambda: core(q, keys, True),
+            "similarity GEMM alone": lambda: gemm(q, keys),
+            "GEMM + lax.top_k (one program)": lambda: gemm_topk(q, keys),
+            "tile_top_k of the similarities": lambda: blocks(s),
+            "lax.top_k of the similarities": lambda: plain(s),
+            "empty compiled call": lambda: empty(q),
+        }
+        col = {n: _time_calls(f, sync, repeats) * 1e3 for n, f in parts.items()}
+        for preset in ("TF32_TF32_F32_X3", "BF16_BF16_F32_X6"):
+            # Near-float32 products on tensor cores, where the backend has them.
+            alg = getattr(lax.DotAlgorithmPreset, preset, None)
+            try:
+                f = jax.jit(lambda a, b, alg=alg: lax.dot_general(
+                    a, b, (((1,), (1,)), ((), ())), precision=alg))
+                err = float(jnp.max(jnp.abs(f(q, keys) - s)))
+                col[f"GEMM {preset} (max |diff| {err:.0e})"] = _time_calls(
+                    lambda: f(q, keys), sync, repeats) * 1e3
+            except Exception as e:  # noqa: BLE001 - not supported on this backend
+                print(f"note: {preset} not available here ({type(e).__name__})")
+        if torch is not None:
+            with torch.inference_mode():
+                tq, tk = torch.from_dlpack(q), torch.from_dlpack(keys)
+                ts = tq @ tk.T
+                chunk = max(1, min(m, 256 * 2**20 // queries))
+                col["torch: GEMM alone"] = _time_calls(lambda: tq @ tk.T, tsync, repeats) * 1e3
+                col["torch: topk of the similarities"] = _time_calls(
+                    lambda: torch.topk(ts, k, dim=1), tsync, repeats) * 1e3
+                col["torch: the search (torch_knn)"] = _time_calls(
+                    lambda: torch_knn(tq, tk, k, chunk), tsync, repeats) * 1e3
+                del tq, tk, ts
+        rows[m] = col
+        del keys, q, s
+    names = list(dict.fromkeys(n.split(" (max")[0] for col in rows.values() for n in col))
+    rows = {m: {n.split(" (max")[0]: v for n, v in col.items()} for m, col in rows.items()}
+    print(f"{'part':<40s}" + "".join(f"{f'{m:,} keys':>16s}" for m in rows))
+    for n in names:
+        print(f"{n:<40s}" + "".join(f"{rows[m].get(n, float('nan')):16.3f}" for m in rows))
 
 
 def compiled_memory(queries: int, bank: int, dim: int, k: int) -> None:
@@ -457,6 +555,10 @@ def main(argv=None):
                     help="time the parts of the two-stage score of one image")
     ap.add_argument("--breakdown-images", type=str, default="1000,20000",
                     help="bank images for --breakdown")
+    ap.add_argument("--search-breakdown", action="store_true",
+                    help="time the parts of the exact search of --torch-queries rows, banks of --search-sizes")
+    ap.add_argument("--search-sizes", type=str, default="10000,100000,1000000",
+                    help="bank sizes for --search-breakdown")
     ap.add_argument("--memory", action="store_true",
                     help="print the compiled exact search's temporaries for --queries x --bank")
     args = ap.parse_args(argv)
@@ -471,6 +573,10 @@ def main(argv=None):
     )
     if args.memory:
         compiled_memory(args.queries, args.bank, args.dim, args.k)
+        return
+    if args.search_breakdown:
+        sizes = [int(v) for v in args.search_sizes.split(",")]
+        search_breakdown(args.dim, args.k, args.torch_queries, max(args.repeats, 20), sizes)
         return
     if args.breakdown:
         images = [int(s) for s in args.breakdown_images.split(",")]

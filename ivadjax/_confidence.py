@@ -24,8 +24,9 @@ def confidence(eps: jax.Array, alpha) -> jax.Array:
 
     Args:
         eps: ``[...]`` scores relative to their threshold (``eps > 1`` is an anomaly).
-        alpha: slope (>= 0), a scalar or broadcastable to ``eps``; 0 gives 0.5 at every
-            finite ``eps`` (an infinite ``eps`` with ``alpha`` 0 gives NaN).
+        alpha: slope (>= 0), a scalar or broadcastable to ``eps``. A slope of 0 gives
+            0.5 at every ``eps``, and ``eps = 1`` gives 0.5 at every slope, infinite
+            ones included (never the NaN of ``0 * inf``).
 
     Returns:
         ``[...]`` confidences in [0.5, 1].
@@ -35,4 +36,8 @@ def confidence(eps: jax.Array, alpha) -> jax.Array:
         >>> [round(float(c), 3) for c in confidence(jnp.array([0.0, 1.0, 2.0]), 2.0)]
         [0.881, 0.5, 0.881]
     """
-    return jax.nn.sigmoid(alpha * jnp.abs(eps - 1.0))
+    d = jnp.abs(eps - 1.0)
+    flat = (d == 0) | ((jnp.asarray(alpha) == 0) & jnp.isinf(d))
+    # The product is taken only where neither factor is 0 (the inner where keeps the
+    # discarded branch, and so the gradient, free of 0 * inf).
+    return jax.nn.sigmoid(jnp.where(flat, 0.0, alpha * jnp.where(flat, 1.0, d)))

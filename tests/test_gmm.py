@@ -353,6 +353,24 @@ def test_confidence_is_half_at_threshold_and_rises_both_ways():
     np.testing.assert_allclose(c, sigmoid(2.0 * np.abs(np.asarray(eps) - 1)), rtol=1e-6)
 
 
+def test_confidence_has_no_nan_from_a_zero_or_infinite_factor():
+    # 0 * inf in alpha * |eps - 1| was NaN: an infinite slope at the threshold, or a
+    # zero slope at an infinite score.
+    c = np.asarray(G.gmr_confidence(jnp.array([1.0, 0.5, 2.0]), jnp.inf))
+    np.testing.assert_array_equal(c, [0.5, 1.0, 1.0])
+    c0 = np.asarray(G.gmr_confidence(jnp.array([jnp.inf, 0.0, 5.0]), 0.0))
+    np.testing.assert_array_equal(c0, [0.5, 0.5, 0.5])
+    grad = jax.grad(lambda a: G.gmr_confidence(jnp.array([1.0, jnp.inf]), a).sum())(0.0)
+    assert np.isfinite(float(grad))
+    # at a zero slope a finite score still pulls the slope: d sigmoid(a d) / da = d / 4
+    g0 = jax.grad(lambda a: G.gmr_confidence(jnp.array([3.0]), a).sum())(0.0)
+    assert float(g0) == pytest.approx(0.5)
+    ga = jax.grad(lambda a: G.gmr_confidence(jnp.array([0.2, 1.0, 3.0]), a).sum())(1.5)
+    d = np.array([0.8, 0.0, 2.0])
+    np.testing.assert_allclose(float(ga), np.sum(d * sigmoid(1.5 * d) * (1 - sigmoid(1.5 * d))),
+                               rtol=1e-5)
+
+
 def _contact_demo(seed, n):
     """Force grows with pose in contact, plus a distance channel."""
     rng = np.random.default_rng(seed)

@@ -439,3 +439,20 @@ def test_float16_features_of_ordinary_size_search_like_float32():
     assert (np.asarray(idx) == ref_i).mean() > 0.9  # float16 may swap near-ties
     with pytest.raises(ValueError, match="NaN or inf"):
         knn(np.where(np.arange(768) == 5, np.float16(np.inf), q), k, 3)
+
+
+def test_huge_finite_features_keep_their_direction():
+    # Rows of values near 1e20 are finite, but their squares overflow float32: summed
+    # as they are, their norm is inf and they became zero vectors (similarity 0).
+    from ivadjax.knn import knn
+    from ivadjax.knn._search import knn_numpy, l2_normalize
+
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(5, 48)).astype(np.float32)
+    x = rng.normal(size=(20, 48)).astype(np.float32)
+    sims, idx = knn(q * 1e20, x * 3e19, 4)
+    ref_s, ref_i = knn_numpy(q.astype(np.float64), x.astype(np.float64), 4)
+    np.testing.assert_allclose(np.asarray(sims), ref_s, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(idx), ref_i)
+    unit = np.asarray(l2_normalize(jnp.asarray(x * 1e20)))
+    np.testing.assert_allclose(np.linalg.norm(unit, axis=1), 1.0, rtol=1e-6)

@@ -49,13 +49,19 @@ EXACT = lax.Precision.HIGHEST
 def _inv_norm(x: jax.Array) -> jax.Array:
     """``1 / ||x||`` over the last axis, in the input's dtype; 0 for zero rows.
 
-    The squares are summed in at least float32: in float16 a row of 768 values of
-    about 10 already overflows (65504), which would make it a zero vector.
+    ``||x|| = m ||x / m||`` with ``m = max |x_i|``: the squares are summed in at
+    least float32 after scaling each row by its largest magnitude, so neither
+    float16 rows of ordinary size (768 values of about 10 overflow 65504) nor
+    float32 rows of values above about 1e19 (whose squares overflow) turn into
+    zero vectors.
     """
     acc = jnp.promote_types(x.dtype, jnp.float32)
     xa = x.astype(acc)
-    sq = jnp.sum(xa * xa, axis=-1)
-    inv = jnp.where(sq > _EPS * _EPS, lax.rsqrt(jnp.maximum(sq, _EPS * _EPS)), 0.0)
+    m = jnp.max(jnp.abs(xa), axis=-1)
+    m_safe = jnp.where(m > 0, m, 1.0)
+    y = xa * (1.0 / m_safe)[..., None]
+    norm = m_safe * jnp.sqrt(jnp.sum(y * y, axis=-1))
+    inv = jnp.where((m > 0) & (norm > _EPS), 1.0 / jnp.maximum(norm, _EPS), 0.0)
     return inv.astype(x.dtype)
 
 
