@@ -457,8 +457,8 @@ def search_breakdown(c: int, k: int, queries: int, repeats: int, sizes) -> None:
     plain = jax.jit(lambda s: lax.top_k(s, k))
     blocks = jax.jit(lambda s: _search.tile_top_k(s, k))
     empty = jax.jit(lambda x: x + 1)
-    rows = {}
-    for m in sizes:
+
+    def one_size(m: int) -> dict:
         kk = jax.random.split(jax.random.fold_in(jax.random.key(5), m), 2)
         keys = _l2n(jax.random.normal(kk[0], (m, c), jnp.float32))
         q = _l2n(jax.random.normal(kk[1], (queries, c), jnp.float32))
@@ -501,9 +501,9 @@ def search_breakdown(c: int, k: int, queries: int, repeats: int, sizes) -> None:
                     lambda: torch.topk(ts, k, dim=1), tsync, repeats) * 1e3
                 col["torch: the search (torch_knn)"] = _time_calls(
                     lambda: torch_knn(tq, tk, k, chunk), tsync, repeats) * 1e3
-                del tq, tk, ts
-        rows[m] = col
-        del keys, q, s
+        return col
+
+    rows = {m: one_size(m) for m in sizes}  # each size's arrays are freed on return
     names = list(dict.fromkeys(n.split(" (max")[0] for col in rows.values() for n in col))
     rows = {m: {n.split(" (max")[0]: v for n, v in col.items()} for m, col in rows.items()}
     print(f"{'part':<40s}" + "".join(f"{f'{m:,} keys':>16s}" for m in rows))
