@@ -23,6 +23,7 @@ of the best times.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import statistics
@@ -280,12 +281,18 @@ def _time_calls(fn, sync, repeats: int) -> float:
     return best
 
 
-def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: int, sizes, json_path=None):
+def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: int, sizes, json_path=None,
+                selects=()):
     """Exact search and two-stage scoring per image against PyTorch, banks of ``sizes`` patches.
 
     Both sides read the same device arrays (shared through DLPack where it works).
-    TF32 is off on both sides: the search is exact in float32.
+    TF32 is off on both sides: the search is exact in float32. ``selects`` names
+    top-k selections (``SELECT_METHODS`` of ``ivadjax/knn/_search.py``) to time
+    besides the default one, each on a line of its own under its bank size.
     """
+    from ivadjax.knn._score import _finish, _two_stage_single
+    from ivadjax.knn._search import _knn_jit, default_select
+
     dev_name = jax.devices()[0].device_kind
     if torch is None:
         print("note: torch is not installed; the torch sweep runs ivadjax alone")
@@ -296,7 +303,8 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         print(f"torch {torch.__version__} on "
               f"{torch.cuda.get_device_name(tdev) if tdev.type == 'cuda' else 'cpu'}")
     print(f"\nexact cosine k-NN, {queries} queries x C={c}, k={k}; two-stage per image: P={p} patches, "
-          f"top_images={top_images}, refine=3 (jax device: {dev_name})")
+          f"top_images={top_images}, refine=3 (jax device: {dev_name}; default top-k selection "
+          f"{default_select()!r})")
     head = (f"{'bank patches':>12s} {'ivadjax ms':>11s} {'torch ms':>9s} {'ivadjax/torch':>14s} {'agree':>6s}"
             f" | {'2-stage ivadjax ms':>19s} {'2-stage torch ms':>17s} {'ratio':>6s} {'map diff':>9s}")
     print(head)
@@ -328,6 +336,15 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         bank = K.Bank(bank_p, bank_g, grid=(int(np.sqrt(p)), int(np.sqrt(p))))
         scorer = K.make_stream_scorer(bank, k=k, top_images=top_images)
         row["ivadjax_two_stage_s"] = _time_calls(lambda: scorer(qi, qg), jax.block_until_ready, repeats)
+        qc, mc = K.default_chunks(queries, m, c)
+        for sel in selects:
+            search = functools.partial(_knn_jit, k=k, chunk_size=mc, query_chunk=qc, select=sel)
+            step = jax.jit(lambda bp, bg, a, b, sel=sel: _finish(_two_stage_single(
+                bp, bg, a, b, k=k, top_images=top_images, select=sel)[None], bank.grid, 3, None))
+            row[f"select_{sel}_knn_s"] = _time_calls(lambda: search(q, keys), jax.block_until_ready,
+                                                     repeats)
+            row[f"select_{sel}_two_stage_s"] = _time_calls(lambda: step(bank_p, bank_g, qi, qg),
+                                                           jax.block_until_ready, repeats)
         line = f"{m:12,d} {row['ivadjax_knn_s'] * 1e3:11.2f}"
         if tdev is not None:
             tq, tkeys = to_torch(q), to_torch(keys)
@@ -353,6 +370,13 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         else:
             line += f" {'-':>9s} {'-':>14s} {'-':>6s} | {row['ivadjax_two_stage_s'] * 1e3:19.3f}"
         print(line, flush=True)
+        for sel in selects:
+            tk, tt = row.get("torch_knn_s"), row.get("torch_two_stage_s")
+            print(f"{'select=' + sel:>12s} {row[f'select_{sel}_knn_s'] * 1e3:11.2f}"
+                  + (f" {'':9s} {row[f'select_{sel}_knn_s'] / tk:13.2f}x {'':6s}" if tk else "")
+                  + f" | {row[f'select_{sel}_two_stage_s'] * 1e3:19.3f}"
+                  + (f" {'':17s} {row[f'select_{sel}_two_stage_s'] / tt:5.2f}x" if tt else ""),
+                  flush=True)
         rows.append(row)
         del bank_p, bank_g, keys, bank, scorer
     print("(times: best of the repeats; ratio = ivadjax time / torch time, below 1 ivadjax is faster; "
@@ -386,7 +410,7 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
              "stage 1 (global similarity + top-k)", "stage 1 + gather + similarity GEMM",
              "patch top-k, block maxima (tile_top_k)", "patch top-k, lax.top_k",
              "box filter", "empty compiled call",
-             "two-stage patch scores, plain lax.top_k", "stage 1 with plain lax.top_k",
+             "two-stage patch scores, select='plain'", "stage 1, select='plain'",
              "torch: two-stage map (torch_two_stage)")
     print(f"{'part':<40s}" + "".join(f"{f'{n:,} images':>16s}" for n in images))
     cols = []
@@ -407,13 +431,9 @@ def two_stage_breakdown(c: int, p: int, k: int, top_images: int, repeats: int, i
         plain = jax.jit(lambda s: lax.top_k(s, k))
         box = jax.jit(lambda m: box_filter(m, 3))
         empty = jax.jit(lambda x: x + 1)
-
-        def stage1_plain_fn(bg, g):
-            return lax.top_k(jnp.dot(bg, _l2n(g), precision=lax.Precision.HIGHEST), top_images)[1]
-
-        stage1_plain = jax.jit(stage1_plain_fn)
-        scores_plain = jax.jit(lambda bp, bg, q, g: 1.0 - jnp.mean(lax.top_k(
-            _candidate_similarities(bp, stage1_plain_fn(bg, g), q), k)[0], axis=-1))
+        stage1_plain = jax.jit(lambda bg, g: _nearest_images(bg, g, top_images, "plain"))
+        scores_plain = jax.jit(lambda bp, bg, q, g: _two_stage_single(bp, bg, q, g, k=k, top_images=top_images,
+                                                                      select="plain"))
         sync = jax.block_until_ready
         calls = (lambda: scorer(q, g), lambda: scorer.step(bank, q, g), lambda: scores(bp, bg, q, g),
                  lambda: stage1(bg, g), lambda: gathered(bp, bg, q, g), lambda: blocks(s),
@@ -551,6 +571,8 @@ def main(argv=None):
                     help="bank sizes (patches) for --torch-sweep")
     ap.add_argument("--torch-queries", type=int, default=1568, help="queries of the --torch-sweep search")
     ap.add_argument("--json", default=None, help="write the --torch-sweep rows to this JSON file")
+    ap.add_argument("--selects", type=str, default="",
+                    help="top-k selections to time besides the default in --torch-sweep (blocks,plain)")
     ap.add_argument("--breakdown", action="store_true",
                     help="time the parts of the two-stage score of one image")
     ap.add_argument("--breakdown-images", type=str, default="1000,20000",
@@ -584,7 +606,9 @@ def main(argv=None):
         return
     if args.torch_sweep:
         sizes = [int(s) for s in args.torch_sizes.split(",")]
-        torch_sweep(args.dim, 196, args.k, args.top_images, args.torch_queries, args.repeats, sizes, args.json)
+        selects = [v for v in args.selects.split(",") if v]
+        torch_sweep(args.dim, 196, args.k, args.top_images, args.torch_queries, args.repeats, sizes, args.json,
+                    selects)
         return
     if args.gpu_sweep:
         sizes = [int(s) for s in args.sweep_sizes.split(",")]

@@ -103,6 +103,38 @@ def test_knn_core_column_slices(chunk, sub_chunk):
     _check_topk(q, x, sims, idx, 7)
 
 
+@pytest.mark.parametrize("select", _search.SELECT_METHODS)
+def test_knn_core_each_top_k_selection_is_exact(select):
+    rng = np.random.default_rng(12)
+    q = rng.standard_normal((19, 12)).astype(np.float32)
+    x = rng.standard_normal((2500, 12)).astype(np.float32)
+    run = jax.jit(lambda a, b: _search.knn_core(a, b, 7, chunk_size=1000, query_chunk=8,
+                                                select=select))
+    sims, idx = run(jnp.asarray(q), jnp.asarray(x))
+    _check_topk(q, x, sims, idx, 7)
+    with pytest.raises(ValueError, match="select"):
+        _search.tile_top_k(jnp.zeros((2, 50)), 3, select="sort")
+
+
+def test_two_stage_scores_agree_across_top_k_selections():
+    from ivadjax.knn._score import _two_stage_single
+
+    rng = np.random.default_rng(13)
+    bp = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((300, 16, 8)), jnp.float32)))
+    bg = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((300, 6)), jnp.float32)))
+    q = rng.standard_normal((16, 8)).astype(np.float32)
+    g = rng.standard_normal(6).astype(np.float32)
+    got = {sel: np.asarray(jax.jit(lambda *a, sel=sel: _two_stage_single(
+        *a, k=5, top_images=20, select=sel))(bp, bg, q, g)) for sel in _search.SELECT_METHODS}
+    # float64 reference: the 20 most similar images, then eq. 1 over their patches
+    gs = bg.astype(np.float64) @ (g / np.linalg.norm(g))
+    cand = bp[np.argsort(-gs)[:20]].reshape(-1, 8).astype(np.float64)
+    s = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ cand.T
+    ref = 1.0 - np.mean(-np.sort(-s, axis=1)[:, :5], axis=1)
+    for sel, v in got.items():
+        np.testing.assert_allclose(v, ref, atol=1e-5, err_msg=sel)
+
+
 def test_sliced_tile_with_ties_is_exact():
     rng = np.random.default_rng(11)
     keys = rng.integers(-3, 4, (4000, 4)).astype(np.float32)

@@ -12,7 +12,8 @@ from jax import lax
 
 from ivadjax._checks import check_array, check_choice, check_int, check_positive_int
 from ivadjax.knn._bank import Bank, flatten_patches
-from ivadjax.knn._search import EXACT, default_chunks, knn_core, l2_normalize, tile_top_k
+from ivadjax.knn._search import (EXACT, default_chunks, default_select, knn_core, l2_normalize,
+                                 tile_top_k)
 
 __all__ = ["score", "box_filter", "MODES"]
 
@@ -44,7 +45,8 @@ def box_filter(maps: jax.Array, size: int) -> jax.Array:
     return s / float(size * size)
 
 
-def _two_stage_single(bank_patches, bank_globals, q, g, *, k: int, top_images: int):
+def _two_stage_single(bank_patches, bank_globals, q, g, *, k: int, top_images: int,
+                      select: Optional[str] = None):
     """Patch scores of one query image, eq. 1 over the patches of its nearest images.
 
     Args:
@@ -52,16 +54,19 @@ def _two_stage_single(bank_patches, bank_globals, q, g, *, k: int, top_images: i
         bank_globals: ``[N, G]`` unit-norm.
         q: ``[Pq, C]`` query patches.
         g: ``[G]`` query global descriptor.
+        select: static top-k selection of both stages (``SELECT_METHODS`` of
+            ``ivadjax/knn/_search.py``); default ``default_select()``.
 
     Returns:
         ``[Pq]`` scores ``s_i = 1 - mean_{j in N_k(i)} cos(f_i, f_j)``.
     """
-    s = _candidate_similarities(bank_patches, _nearest_images(bank_globals, g, top_images), q)
-    sims, _ = tile_top_k(s, k)
+    select = default_select() if select is None else select
+    s = _candidate_similarities(bank_patches, _nearest_images(bank_globals, g, top_images, select), q)
+    sims, _ = tile_top_k(s, k, select=select)
     return 1.0 - jnp.mean(sims, axis=-1)
 
 
-def _nearest_images(bank_globals, g, top_images: int):
+def _nearest_images(bank_globals, g, top_images: int, select: str = "blocks"):
     """Stage 1: ``[T]`` indices of the bank images whose unit-norm ``[N, G]`` global
     descriptors are most cosine-similar to the query's ``g [G]``.
 
@@ -69,7 +74,7 @@ def _nearest_images(bank_globals, g, top_images: int):
     a plain ``lax.top_k`` over all N similarities was the slow part of stage 1 at large
     banks (``benchmarks/knn.py --breakdown``; docs/performance.md)."""
     gs = jnp.dot(bank_globals, l2_normalize(g), precision=EXACT)  # [N]
-    return tile_top_k(gs[None, :], top_images)[1][0]
+    return tile_top_k(gs[None, :], top_images, select=select)[1][0]
 
 
 def _candidate_similarities(bank_patches, img, q):

@@ -81,7 +81,20 @@ def _block_size(width: int, k: int) -> int:
     return target
 
 
-def tile_top_k(s: jax.Array, k: int, col_scale: jax.Array | None = None):
+#: How a tile's top-k is selected: ``"blocks"`` through the block maxima (two small
+#: ``lax.top_k`` calls), ``"plain"`` with one ``lax.top_k`` over the whole row.
+SELECT_METHODS = ("blocks", "plain")
+
+
+def default_select(platform: str | None = None) -> str:
+    """The top-k selection of ``platform`` (JAX's default backend if None): the block
+    maxima everywhere (``benchmarks/knn.py --search-breakdown`` times both)."""
+    platform = platform or jax.default_backend()
+    return "blocks"
+
+
+def tile_top_k(s: jax.Array, k: int, col_scale: jax.Array | None = None, *,
+               select: str = "blocks"):
     """Exact top-k along the last axis of one tile, by block maxima.
 
     Args:
@@ -89,15 +102,18 @@ def tile_top_k(s: jax.Array, k: int, col_scale: jax.Array | None = None):
         k: number of neighbours, ``k <= W``.
         col_scale: optional ``[W]`` factor per column applied before ranking (the
             inverse key norms, so that keys need not be normalised in memory).
+        select: static, one of ``SELECT_METHODS``; ``"plain"`` skips the block maxima.
 
     Returns:
         values ``[R, k]`` in descending order and column indices ``[R, k]`` int32.
     """
+    if select not in SELECT_METHODS:
+        raise ValueError(f"select must be one of {SELECT_METHODS}, got {select!r}")
     rows, width = s.shape
     bs = _block_size(width, k)
     nb_full, rem = divmod(width, bs)
     num_blocks = nb_full + (1 if rem else 0)
-    if num_blocks < 2 * k or width <= 4 * k * bs:
+    if select == "plain" or num_blocks < 2 * k or width <= 4 * k * bs:
         # Small tile: the plain top-k is as cheap as the two-level one.
         if col_scale is not None:
             s = s * col_scale[None, :]
@@ -215,6 +231,7 @@ def knn_core(
     query_chunk: int,
     normalized: bool = False,
     sub_chunk: int | None = None,
+    select: str | None = None,
 ):
     """Traceable exact cosine k-NN (no argument checks); see :func:`knn`.
 
@@ -227,12 +244,17 @@ def knn_core(
         normalized: static; if True both inputs are taken as unit-norm already.
         sub_chunk: static column-slice width of a tile's GEMM (0 = one GEMM per
             tile); default 2048 on CPU, 0 elsewhere.
+        select: static top-k selection of each tile (``SELECT_METHODS``); default
+            :func:`default_select`. ``"plain"`` computes every tile in one GEMM.
 
     Returns:
         ``(similarities [Q, k], indices [Q, k] int32)``, similarities descending.
     """
     if sub_chunk is None:
         sub_chunk = 2048 if jax.default_backend() == "cpu" else 0
+    select = default_select() if select is None else select
+    if select == "plain":
+        sub_chunk = 0  # the column slices exist for the block maxima
     num_q, dim = queries.shape
     num_m = keys.shape[0]
     dtype = jnp.result_type(queries.dtype, keys.dtype)
@@ -256,7 +278,7 @@ def knn_core(
             kc = lax.dynamic_slice_in_dim(keys, start, width, axis=0)
             s = lax.dot_general(qb, kc, (((1,), (1,)), ((), ())), precision=EXACT)  # [qc, width]
             scale = None if inv_k is None else lax.dynamic_slice_in_dim(inv_k, start, width)
-            v, c = tile_top_k(s, min(k, width), scale)
+            v, c = tile_top_k(s, min(k, width), scale, select=select)
             return v, c + start
 
         parts_v, parts_i = [], []
@@ -292,9 +314,10 @@ def knn_core(
     return v.reshape(nq * qc, k)[:num_q], i.reshape(nq * qc, k)[:num_q]
 
 
-@functools.partial(jax.jit, static_argnames=("k", "chunk_size", "query_chunk"))
-def _knn_jit(queries, keys, *, k, chunk_size, query_chunk):
-    sims, idx = knn_core(queries, keys, k, chunk_size=chunk_size, query_chunk=query_chunk)
+@functools.partial(jax.jit, static_argnames=("k", "chunk_size", "query_chunk", "select"))
+def _knn_jit(queries, keys, *, k, chunk_size, query_chunk, select=None):
+    sims, idx = knn_core(queries, keys, k, chunk_size=chunk_size, query_chunk=query_chunk,
+                         select=select)
     # One flag, checked on the host (element-wise: a sum of squares would overflow
     # for large finite values, in float16 already at ordinary feature sizes).
     finite = jnp.all(jnp.isfinite(queries)) & jnp.all(jnp.isfinite(keys))
