@@ -49,20 +49,22 @@ EXACT = lax.Precision.HIGHEST
 def _inv_norm(x: jax.Array) -> jax.Array:
     """``1 / ||x||`` over the last axis, in the input's dtype; 0 for zero rows.
 
-    ``||x|| = m ||x / m||`` with ``m = max |x_i|``: the squares are summed in at
-    least float32 after scaling each row by its largest magnitude, so neither
-    float16 rows of ordinary size (768 values of about 10 overflow 65504) nor
-    float32 rows of values above about 1e19 (whose squares overflow) turn into
-    zero vectors.
+    The squares are summed in at least float32: in float16 a row of 768 values of
+    about 10 already overflows (65504), which would make it a zero vector. A float32
+    row of finite values above about 1e19 overflows too; its norm is taken as
+    ``m ||x / m||`` with ``m = max |x_i|`` instead (every other row keeps the direct
+    sum, to the last bit).
     """
     acc = jnp.promote_types(x.dtype, jnp.float32)
     xa = x.astype(acc)
+    sq = jnp.sum(xa * xa, axis=-1)
+    inv = jnp.where(sq > _EPS * _EPS, lax.rsqrt(jnp.maximum(sq, _EPS * _EPS)), 0.0)
     m = jnp.max(jnp.abs(xa), axis=-1)
-    m_safe = jnp.where(m > 0, m, 1.0)
+    big = jnp.isinf(sq) & jnp.isfinite(m)  # finite values whose squares overflow
+    m_safe = jnp.where(big, m, 1.0)
     y = xa * (1.0 / m_safe)[..., None]
-    norm = m_safe * jnp.sqrt(jnp.sum(y * y, axis=-1))
-    inv = jnp.where((m > 0) & (norm > _EPS), 1.0 / jnp.maximum(norm, _EPS), 0.0)
-    return inv.astype(x.dtype)
+    inv_big = 1.0 / (m_safe * jnp.sqrt(jnp.sum(y * y, axis=-1)))
+    return jnp.where(big, inv_big, inv).astype(x.dtype)
 
 
 def l2_normalize(x: jax.Array) -> jax.Array:
@@ -86,10 +88,12 @@ def _block_size(width: int, k: int) -> int:
 SELECT_METHODS = ("blocks", "plain")
 
 
-def default_select(platform: str | None = None) -> str:
-    """The top-k selection of ``platform`` (JAX's default backend if None): the block
-    maxima everywhere (``benchmarks/knn.py --search-breakdown`` times both)."""
-    platform = platform or jax.default_backend()
+def default_select() -> str:
+    """The default top-k selection: the block maxima, on every platform.
+
+    Both were timed on the 2-core CPU and on one H200 (docs/performance.md), and the
+    block maxima were faster there; ``benchmarks/knn.py --search-breakdown`` and
+    ``--torch-sweep --selects blocks,plain`` time them on another machine."""
     return "blocks"
 
 
