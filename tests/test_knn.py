@@ -119,18 +119,23 @@ def test_knn_core_each_top_k_selection_is_exact(select):
 def test_two_stage_scores_agree_across_top_k_selections():
     from ivadjax.knn._score import _two_stage_single
 
+    # Sizes at which "blocks" takes the block maxima in both stages (2,000 image
+    # similarities for 5 images; 320 candidate patches for 3 neighbours).
     rng = np.random.default_rng(13)
-    bp = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((300, 16, 8)), jnp.float32)))
-    bg = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((300, 6)), jnp.float32)))
-    q = rng.standard_normal((16, 8)).astype(np.float32)
+    bp = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((2000, 64, 8)), jnp.float32)))
+    bg = np.asarray(_search.l2_normalize(jnp.asarray(rng.standard_normal((2000, 6)), jnp.float32)))
+    q = rng.standard_normal((64, 8)).astype(np.float32)
     g = rng.standard_normal(6).astype(np.float32)
+    for width, kk in ((2000, 5), (320, 3)):
+        bs = _search._block_size(width, kk)
+        assert width // bs >= 2 * kk and width > 4 * kk * bs
     got = {sel: np.asarray(jax.jit(lambda *a, sel=sel: _two_stage_single(
-        *a, k=5, top_images=20, select=sel))(bp, bg, q, g)) for sel in _search.SELECT_METHODS}
-    # float64 reference: the 20 most similar images, then eq. 1 over their patches
+        *a, k=3, top_images=5, select=sel))(bp, bg, q, g)) for sel in _search.SELECT_METHODS}
+    # float64 reference: the 5 most similar images, then eq. 1 over their patches
     gs = bg.astype(np.float64) @ (g / np.linalg.norm(g))
-    cand = bp[np.argsort(-gs)[:20]].reshape(-1, 8).astype(np.float64)
+    cand = bp[np.argsort(-gs)[:5]].reshape(-1, 8).astype(np.float64)
     s = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ cand.T
-    ref = 1.0 - np.mean(-np.sort(-s, axis=1)[:, :5], axis=1)
+    ref = 1.0 - np.mean(-np.sort(-s, axis=1)[:, :3], axis=1)
     for sel, v in got.items():
         np.testing.assert_allclose(v, ref, atol=1e-5, err_msg=sel)
 

@@ -66,13 +66,14 @@ def _two_stage_single(bank_patches, bank_globals, q, g, *, k: int, top_images: i
     return 1.0 - jnp.mean(sims, axis=-1)
 
 
-def _nearest_images(bank_globals, g, top_images: int, select: str = "blocks"):
+def _nearest_images(bank_globals, g, top_images: int, select: Optional[str] = None):
     """Stage 1: ``[T]`` indices of the bank images whose unit-norm ``[N, G]`` global
     descriptors are most cosine-similar to the query's ``g [G]``.
 
     The top-T goes through the block maxima of ``tile_top_k`` (exact, as in stage 2):
     a plain ``lax.top_k`` over all N similarities was the slow part of stage 1 at large
     banks (``benchmarks/knn.py --breakdown``; docs/performance.md)."""
+    select = default_select() if select is None else select
     gs = jnp.dot(bank_globals, l2_normalize(g), precision=EXACT)  # [N]
     return tile_top_k(gs[None, :], top_images, select=select)[1][0]
 
