@@ -228,15 +228,25 @@ def _torch_sync(dev):
         torch.cuda.synchronize()
 
 
-def torch_knn(q, keys, k: int, chunk: int):
+def torch_knn(q, keys, k: int, chunk: int, normalize: bool = False):
     """PyTorch peer: exact cosine top-k with the bank in chunks and a running top-k merge.
 
-    ``q`` ``[Q, C]`` and ``keys`` ``[M, C]`` unit-norm; one ``[Q, chunk]`` tile at a time, so
-    no size runs out of memory (a dense ``[Q, M]`` would need ``4 Q M`` bytes).
+    ``q`` ``[Q, C]`` and ``keys`` ``[M, C]``; one ``[Q, chunk]`` tile at a time, so no size
+    runs out of memory (a dense ``[Q, M]`` would need ``4 Q M`` bytes). With ``normalize``
+    the inputs may have any norm and the work is that of ``ivadjax.knn.knn``: the queries
+    are normalised, and each tile's columns are scaled by the inverse key norms (taken
+    once over the bank), the keys themselves left as they are; without it both are taken
+    as unit-norm already (the work of ``knn_core(..., normalized=True)``).
     """
+    inv = None
+    if normalize:
+        q = torch.nn.functional.normalize(q, dim=1)
+        inv = 1.0 / keys.norm(dim=1).clamp_min(1e-12)  # [M]
     best_v = best_i = None
     for start in range(0, keys.shape[0], chunk):
         s = q @ keys[start:start + chunk].T  # [Q, chunk]
+        if inv is not None:
+            s = s * inv[start:start + chunk][None, :]
         v, i = torch.topk(s, min(k, s.shape[1]), dim=1)
         i = i + start
         if best_v is None:
@@ -270,14 +280,21 @@ def torch_two_stage(bank_p, bank_g, q, g, k: int, top_images: int, refine: int, 
     return m, m.max()
 
 
+#: Seconds of timed calls per cell at least (``--min-time``): a few calls of a
+#: sub-millisecond function span too short a time to be typical of the card.
+MIN_TIME = 0.25
+
+
 def _time_calls(fn, sync, repeats: int) -> float:
-    """Best of ``repeats`` synchronised calls, after one warm-up (which compiles)."""
+    """Best of at least ``repeats`` synchronised calls spanning at least ``MIN_TIME``
+    seconds, after one warm-up (which compiles)."""
     sync(fn())
-    best = float("inf")
-    for _ in range(repeats):
+    best, n, start = float("inf"), 0, time.perf_counter()
+    while n < repeats or time.perf_counter() - start < MIN_TIME:
         t0 = time.perf_counter()
         sync(fn())
         best = min(best, time.perf_counter() - t0)
+        n += 1
     return best
 
 
@@ -291,7 +308,7 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
     besides the default one, each on a line of its own under its bank size.
     """
     from ivadjax.knn._score import _finish, _two_stage_single
-    from ivadjax.knn._search import _knn_jit, default_select
+    from ivadjax.knn._search import _knn_jit, default_select, knn_core
 
     dev_name = jax.devices()[0].device_kind
     if torch is None:
@@ -333,10 +350,14 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         qg = bank_g[0] + 0.1
         row = {"bank": m, "images": n, "queries": queries}
         row["ivadjax_knn_s"] = _time_calls(lambda: K.knn(q, keys, k), jax.block_until_ready, repeats)
+        row["ivadjax_knn_nocheck_s"] = _time_calls(lambda: K.knn(q, keys, k, check_finite=False),
+                                                   jax.block_until_ready, repeats)
         bank = K.Bank(bank_p, bank_g, grid=(int(np.sqrt(p)), int(np.sqrt(p))))
         scorer = K.make_stream_scorer(bank, k=k, top_images=top_images)
         row["ivadjax_two_stage_s"] = _time_calls(lambda: scorer(qi, qg), jax.block_until_ready, repeats)
         qc, mc = K.default_chunks(queries, m, c)
+        core = jax.jit(lambda a, b: knn_core(a, b, k, chunk_size=mc, query_chunk=qc, normalized=True))
+        row["ivadjax_core_unit_s"] = _time_calls(lambda: core(q, keys), jax.block_until_ready, repeats)
         for sel in selects:
             search = functools.partial(_knn_jit, k=k, chunk_size=mc, query_chunk=qc, select=sel)
             step = jax.jit(lambda bp, bg, a, b, sel=sel: _finish(_two_stage_single(
@@ -352,8 +373,11 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
             chunk = max(1, min(m, 256 * 2**20 // queries))  # 1 GB tiles, as ivadjax's default
             sync = lambda _out: _torch_sync(tdev)  # noqa: E731
             with torch.inference_mode():
-                row["torch_knn_s"] = _time_calls(lambda: torch_knn(tq, tkeys, k, chunk), sync, repeats)
-                _, ti = torch_knn(tq, tkeys, k, chunk)
+                # The public call normalises; so does this peer (same work).
+                row["torch_knn_s"] = _time_calls(lambda: torch_knn(tq, tkeys, k, chunk, normalize=True),
+                                                 sync, repeats)
+                row["torch_knn_unit_s"] = _time_calls(lambda: torch_knn(tq, tkeys, k, chunk), sync, repeats)
+                _, ti = torch_knn(tq, tkeys, k, chunk, normalize=True)
                 row["torch_two_stage_s"] = _time_calls(
                     lambda: torch_two_stage(tbp, tbg, tqi, tqg, k, top_images, 3, bank.grid), sync, repeats)
                 tmap, _ = torch_two_stage(tbp, tbg, tqi, tqg, k, top_images, 3, bank.grid)
@@ -370,6 +394,12 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         else:
             line += f" {'-':>9s} {'-':>14s} {'-':>6s} | {row['ivadjax_two_stage_s'] * 1e3:19.3f}"
         print(line, flush=True)
+        tk = row.get("torch_knn_s")
+        print(f"{'no check':>12s} {row['ivadjax_knn_nocheck_s'] * 1e3:11.2f}"
+              + (f" {'':9s} {row['ivadjax_knn_nocheck_s'] / tk:13.2f}x" if tk else ""), flush=True)
+        tu = row.get("torch_knn_unit_s")
+        print(f"{'unit-norm':>12s} {row['ivadjax_core_unit_s'] * 1e3:11.2f}"
+              + (f" {tu * 1e3:9.2f} {row['ivadjax_core_unit_s'] / tu:13.2f}x" if tu else ""), flush=True)
         for sel in selects:
             tk, tt = row.get("torch_knn_s"), row.get("torch_two_stage_s")
             print(f"{'select=' + sel:>12s} {row[f'select_{sel}_knn_s'] * 1e3:11.2f}"
@@ -380,7 +410,9 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         rows.append(row)
         del bank_p, bank_g, keys, bank, scorer
     print("(times: best of the repeats; ratio = ivadjax time / torch time, below 1 ivadjax is faster; "
-          "agree = fraction of equal neighbour indices)")
+          "agree = fraction of equal neighbour indices; first line: knn() against a peer that normalises "
+          "as it does; no check: knn(..., check_finite=False); unit-norm: knn_core(normalized=True) against the peer on unit-norm inputs; "
+          "select=: the compiled search with that top-k selection, against the normalising peer)")
     if json_path:
         import json
 
@@ -489,6 +521,8 @@ def search_breakdown(c: int, k: int, queries: int, repeats: int, sizes) -> None:
         sync = jax.block_until_ready
         parts = {
             "public knn (checks, finite flag)": lambda: K.knn(q, keys, k),
+            "public knn, check_finite=False": lambda: K.knn(q, keys, k, check_finite=False),
+            "finite flag to the host, alone": lambda: bool(_search._finite_flag(q, keys)),
             "compiled search (_knn_jit)": lambda: _search._knn_jit(q, keys, k=k, chunk_size=mc,
                                                                    query_chunk=qc),
             "knn_core, normalising": lambda: core(q, keys, False),
@@ -521,6 +555,8 @@ def search_breakdown(c: int, k: int, queries: int, repeats: int, sizes) -> None:
                     lambda: torch.topk(ts, k, dim=1), tsync, repeats) * 1e3
                 col["torch: the search (torch_knn)"] = _time_calls(
                     lambda: torch_knn(tq, tk, k, chunk), tsync, repeats) * 1e3
+                col["torch: the search, normalising"] = _time_calls(
+                    lambda: torch_knn(tq, tk, k, chunk, normalize=True), tsync, repeats) * 1e3
         return col
 
     rows = {m: one_size(m) for m in sizes}  # each size's arrays are freed on return
@@ -549,12 +585,15 @@ def compiled_memory(queries: int, bank: int, dim: int, k: int) -> None:
 
 
 def main(argv=None):
+    global MIN_TIME
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bank", type=int, default=39_200, help="bank rows for the search table")
     ap.add_argument("--queries", type=int, default=1_568)
     ap.add_argument("--dim", type=int, default=384)
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--min-time", type=float, default=MIN_TIME,
+                    help="seconds of timed calls per cell at least (best of them is reported)")
     ap.add_argument("--threads", type=int, default=None, help="faiss OpenMP threads (default: all cores)")
     ap.add_argument("--skip-search", action="store_true")
     ap.add_argument("--skip-scoring", action="store_true")
@@ -584,6 +623,7 @@ def main(argv=None):
     ap.add_argument("--memory", action="store_true",
                     help="print the compiled exact search's temporaries for --queries x --bank")
     args = ap.parse_args(argv)
+    MIN_TIME = args.min_time
 
     cores = os.cpu_count()
     if faiss is not None:

@@ -133,6 +133,18 @@ def test_em_kernel_forms_agree(options):
     np.testing.assert_allclose(float(got.log_likelihood), float(ref.log_likelihood), atol=1e-5)
 
 
+def test_chunk_length_per_platform(monkeypatch):
+    # The layout rule (the fits of each layout agree: test_em_kernel_forms_agree):
+    # 32,768 samples per chunk on a CPU; on an accelerator too while the data fill at
+    # most 4 such chunks, else 8,192.
+    em = G._em
+    sizes = (1, 100_000, 4 * 32_768, 4 * 32_768 + 1, 1_000_000)
+    shape = lambda n: jax.ShapeDtypeStruct((n, 9), jnp.float32)  # noqa: E731
+    assert [em._chunk_length(shape(n)) for n in sizes] == [32_768] * 5
+    monkeypatch.setattr(em, "_platform", lambda x: "gpu")
+    assert [em._chunk_length(shape(n)) for n in sizes] == [32_768, 32_768, 32_768, 8_192, 8_192]
+
+
 def test_vmap_reruns_exactly_only_where_needed():
     # One member has a tight, far cluster (the moment form cancels, the fit reruns
     # with exact covariances); the other does not. Both match their single fits.

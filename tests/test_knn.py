@@ -187,6 +187,23 @@ def test_knn_bad_input(q, x, k, match):
         K.knn(jnp.asarray(q, jnp.float32), jnp.asarray(x, jnp.float32), k)
 
 
+def test_knn_without_the_finite_check():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(7, 5)).astype(np.float32)
+    x = rng.normal(size=(40, 5)).astype(np.float32)
+    s, i = K.knn(q, x, 4, check_finite=False)
+    ref_s, ref_i = _search.knn_numpy(q, x, 4)
+    np.testing.assert_array_equal(np.asarray(i), ref_i)
+    np.testing.assert_allclose(np.asarray(s), ref_s, atol=1e-6)
+    # Unchecked, a NaN bank returns (unspecified values) instead of raising.
+    s, i = K.knn(q, np.full_like(x, np.nan), 4, check_finite=False)
+    assert s.shape == (7, 4) and i.shape == (7, 4)
+    with pytest.raises(ValueError, match="NaN"):
+        K.knn(q, np.full_like(x, np.nan), 4)
+    with pytest.raises(ValueError, match="check_finite must be True or False"):
+        K.knn(q, x, 4, check_finite="no")
+
+
 # ----------------------------------------------------------------------------- bank / score
 
 

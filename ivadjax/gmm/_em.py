@@ -93,8 +93,12 @@ _CHUNK = 32768
 # On an accelerator the chunks are shorter: the C partial sums are C independent
 # products, and more of them keep more of the card busy. Measured on an H200 at
 # N = 1M (benchmarks/gmm.py --chunks 32768): 1.78 ms per iteration in chunks of 32768
-# (31 chunks), 0.32 ms in chunks of 8192 (123 chunks).
+# (31 chunks), 0.32 ms in chunks of 8192 (123 chunks); on an H100 2.21 against 0.38 ms.
 _ACCELERATOR_CHUNK = 8192
+# ... except where the data fill at most this many chunks of _CHUNK: on an H100 at
+# N = 100k an iteration took 0.084 ms in 4 chunks of 25,088 and 0.34 ms in 13 chunks
+# of 7,808 (docs/performance.md).
+_ACCELERATOR_FEW_CHUNKS = 4
 # Up to this many features the small-D kernels below are used (planes E-step,
 # moment-feature M-step, unrolled Cholesky); above it, batched matrix products.
 _MAX_SMALL_DIMS = 16
@@ -605,5 +609,9 @@ def _block_size(x) -> int:
 
 
 def _chunk_length(x) -> int:
-    """Samples per chunk of the data layout on ``x``'s platform (see ``_CHUNK``)."""
-    return _CHUNK if _platform(x) == "cpu" else _ACCELERATOR_CHUNK
+    """Samples per chunk of the data layout of ``x [N, D]`` on its platform (see
+    ``_CHUNK``): ``_CHUNK`` on a CPU and on an accelerator for data that fill at most
+    ``_ACCELERATOR_FEW_CHUNKS`` such chunks, ``_ACCELERATOR_CHUNK`` otherwise."""
+    if _platform(x) == "cpu" or -(-x.shape[0] // _CHUNK) <= _ACCELERATOR_FEW_CHUNKS:
+        return _CHUNK
+    return _ACCELERATOR_CHUNK

@@ -320,15 +320,18 @@ def knn_core(
 
 @functools.partial(jax.jit, static_argnames=("k", "chunk_size", "query_chunk", "select"))
 def _knn_jit(queries, keys, *, k, chunk_size, query_chunk, select=None):
-    sims, idx = knn_core(queries, keys, k, chunk_size=chunk_size, query_chunk=query_chunk,
-                         select=select)
-    # One flag, checked on the host (element-wise: a sum of squares would overflow
-    # for large finite values, in float16 already at ordinary feature sizes).
-    finite = jnp.all(jnp.isfinite(queries)) & jnp.all(jnp.isfinite(keys))
-    return sims, idx, finite
+    return knn_core(queries, keys, k, chunk_size=chunk_size, query_chunk=query_chunk, select=select)
 
 
-def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: int | None = None):
+@jax.jit
+def _finite_flag(queries, keys):
+    # Element-wise: a sum of squares would overflow for large finite values, in
+    # float16 already at ordinary feature sizes.
+    return jnp.all(jnp.isfinite(queries)) & jnp.all(jnp.isfinite(keys))
+
+
+def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: int | None = None,
+        check_finite: bool = True):
     """Exact cosine k-nearest neighbours of each query among the keys.
 
     ``sim(q, x) = q . x / (||q|| ||x||)``; zero vectors have similarity 0 to
@@ -346,6 +349,11 @@ def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: in
         chunk_size: bank rows per tile (static); default from the sizes and the
             backend, see :func:`default_chunks`.
         query_chunk: query rows per tile (static); default likewise.
+        check_finite: check both inputs for NaN and inf (the default). The check
+            reads both inputs once more and one flag back to the host (a small
+            program of its own, copied while the search runs; what it costs on a
+            GPU: docs/performance.md). Pass False to skip it, as ``scipy.linalg``
+            allows; non-finite inputs then give unspecified results.
 
     Returns:
         ``(similarities [Q, k], indices [Q, k] int32)``, similarities in
@@ -353,8 +361,9 @@ def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: in
 
     Raises:
         ValueError: on non-2-D inputs, mismatched channels, an empty bank,
-            ``k < 1`` or ``k > M``, or NaN/inf in either input (checked when the
-            call is not itself being traced).
+            ``k < 1`` or ``k > M``, a ``check_finite`` that is not a bool, or
+            NaN/inf in either input (checked when ``check_finite`` is True and
+            the call is not itself being traced).
 
     Example:
         >>> import jax.numpy as jnp
@@ -383,8 +392,17 @@ def knn(queries, keys, k: int, *, chunk_size: int | None = None, query_chunk: in
     qc_d, mc_d = default_chunks(num_q, num_m, keys.shape[1])
     mc = check_positive_int("chunk_size", chunk_size) if chunk_size is not None else mc_d
     qc = check_positive_int("query_chunk", query_chunk) if query_chunk is not None else qc_d
-    sims, idx, finite = _knn_jit(queries, keys, k=k, chunk_size=min(mc, num_m), query_chunk=min(qc, num_q))
-    if is_concrete(finite) and not bool(finite):
+    if not isinstance(check_finite, (bool, np.bool_)):
+        raise ValueError(f"check_finite must be True or False, got {check_finite!r}")
+    finite = None
+    if check_finite and is_concrete(queries, keys):
+        # The flag is its own small program, dispatched first and copied to the host
+        # while the search runs: reading it then does not wait for the search.
+        queries, keys = jnp.asarray(queries), jnp.asarray(keys)  # one transfer for both programs
+        finite = _finite_flag(queries, keys)
+        finite.copy_to_host_async()
+    sims, idx = _knn_jit(queries, keys, k=k, chunk_size=min(mc, num_m), query_chunk=min(qc, num_q))
+    if finite is not None and not bool(finite):
         raise ValueError("queries or keys contain NaN or inf values")
     return sims, idx
 
