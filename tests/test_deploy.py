@@ -157,26 +157,36 @@ def _set_param(text, key, value):
     return pat.sub(lambda m: m.group(1) + value, text, count=1)
 
 
+def _assert_decisions(out, det, thresholds, x_in, x_out):
+    """The runtime's decisions are those of the detector with ``thresholds``: exactly
+    those of the float64 computation, and of the float32 jax path wherever a score is
+    not within float32 rounding of its threshold (|eps - 1| >= 1e-5)."""
+    ref64 = _float64_reference(det.replace(d_max=np.asarray(thresholds, np.float64)), x_in, x_out)
+    np.testing.assert_array_equal(out.pred, ref64.pred)
+    ref32 = gmm.gmr_detect(det.replace(d_max=np.asarray(thresholds, np.float32)), x_in, x_out)
+    clear = np.abs(ref64.eps - 1.0) >= 1e-5
+    assert clear.mean() > 0.95
+    np.testing.assert_array_equal(out.pred[clear], np.asarray(ref32.pred)[clear])
+
+
 def test_operator_edits_in_yaml_change_decisions(setup, tmp_path):
     cal, paths, x_in, x_out = setup
     det = cal.detector
     text = open(paths["ros2"]).read()
-    # 1. Thresholds scaled by 1.3: fewer alarms, exactly those of the jax detector with them.
+    # 1. Thresholds scaled by 1.3: fewer alarms, exactly those of the detector with them.
     thr = np.asarray(det.d_max, np.float64) * 1.3
     edited = _set_param(text, "thresholds", "[" + ", ".join(repr(float(v)) for v in thr.ravel()) + "]")
     (tmp_path / "t.yaml").write_text(edited)
     rt = deploy.load(tmp_path / "t.yaml")  # the content hash does not cover thresholds
-    ref = gmm.gmr_detect(det.replace(d_max=thr.astype(np.float32)), x_in, x_out)
     out = rt.score(x_in, x_out)
-    np.testing.assert_array_equal(out.pred, np.asarray(ref.pred))
+    _assert_decisions(out, det, thr, x_in, x_out)
     assert out.pred.sum() < deploy.load(paths["ros2"]).score(x_in, x_out).pred.sum()
     # 2. The false-alarm target raised to 0.1: thresholds come from the calibration table.
     (tmp_path / "a.yaml").write_text(_set_param(text, "false_alarm_rate", "0.1"))
     rt = deploy.load(tmp_path / "a.yaml")
     table = cal.table[list(cal.rates).index(0.1)]
     np.testing.assert_allclose(rt.thresholds, table, rtol=1e-6)
-    ref = gmm.gmr_detect(det.replace(d_max=table.astype(np.float32)), x_in, x_out)
-    np.testing.assert_array_equal(rt.score(x_in, x_out).pred, np.asarray(ref.pred))
+    _assert_decisions(rt.score(x_in, x_out), det, rt.thresholds, x_in, x_out)
     # A rate between table entries takes the largest tabulated rate below it.
     rt = deploy.load(paths["ros2"], false_alarm_rate=0.07)
     np.testing.assert_allclose(rt.thresholds, cal.table[list(cal.rates).index(0.05)], rtol=1e-6)
