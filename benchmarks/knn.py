@@ -410,9 +410,10 @@ def torch_sweep(c: int, p: int, k: int, top_images: int, queries: int, repeats: 
         rows.append(row)
         del bank_p, bank_g, keys, bank, scorer
     print("(times: best of the repeats; ratio = ivadjax time / torch time, below 1 ivadjax is faster; "
-          "agree = fraction of equal neighbour indices; first line: knn() against a peer that normalises "
-          "as it does; no check: knn(..., check_finite=False); unit-norm: knn_core(normalized=True) against the peer on unit-norm inputs; "
-          "select=: the compiled search with that top-k selection, against the normalising peer)")
+          "agree = fraction of equal neighbour indices; first line: knn() against a peer that "
+          "normalises as it does; no check: knn(..., check_finite=False); unit-norm: "
+          "knn_core(normalized=True) against the peer on unit-norm inputs; select=: the compiled "
+          "search with that top-k selection, against the normalising peer)")
     if json_path:
         import json
 

@@ -140,6 +140,7 @@ def test_chunk_length_per_platform(monkeypatch):
     em = G._em
     sizes = (1, 100_000, 4 * 32_768, 4 * 32_768 + 1, 1_000_000)
     shape = lambda n: jax.ShapeDtypeStruct((n, 9), jnp.float32)  # noqa: E731
+    monkeypatch.setattr(em, "_platform", lambda x: "cpu")  # whatever runs the tests
     assert [em._chunk_length(shape(n)) for n in sizes] == [32_768] * 5
     monkeypatch.setattr(em, "_platform", lambda x: "gpu")
     assert [em._chunk_length(shape(n)) for n in sizes] == [32_768, 32_768, 32_768, 8_192, 8_192]

@@ -96,7 +96,7 @@ _CHUNK = 32768
 # (31 chunks), 0.32 ms in chunks of 8192 (123 chunks); on an H100 2.21 against 0.38 ms.
 _ACCELERATOR_CHUNK = 8192
 # ... except where the data fill at most this many chunks of _CHUNK: on an H100 at
-# N = 100k an iteration took 0.084 ms in 4 chunks of 25,088 and 0.34 ms in 13 chunks
+# N = 100k an iteration took 0.083-0.085 ms in 4 chunks of 25,088 and 0.34 ms in 13 chunks
 # of 7,808 (docs/performance.md).
 _ACCELERATOR_FEW_CHUNKS = 4
 # Up to this many features the small-D kernels below are used (planes E-step,
