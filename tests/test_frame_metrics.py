@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import accuracy_score, f1_score, precision_score, recall_score
 
-from ivadjax.eval import frame_metrics, majority_filter
+from ivadjax.eval import detection_runs, frame_metrics, majority_filter
 
 
 def test_frame_scores_equal_sklearn():
@@ -136,3 +136,30 @@ def test_degenerate_inputs_are_named():
     assert m["f1"] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="dt must be a positive number"):
         frame_metrics(np.array([1]), np.array([1]), dt=True)
+
+
+def test_detection_runs_match_a_loop_and_give_the_event_delay():
+    rng = np.random.default_rng(3)
+    label = np.zeros((40, 30), bool)
+    for b in range(30):  # the last 10 episodes stay normal
+        s = rng.integers(0, 25)
+        label[b, s:s + rng.integers(1, 10)] = True
+    pred = rng.random((40, 30)) < 0.35
+    runs = detection_runs(pred, label)
+    for b in range(40):
+        both = np.flatnonzero(pred[b] & label[b])
+        first_label = np.flatnonzero(label[b])[0] if label[b].any() else -1
+        assert runs["first_label"][b] == first_label
+        assert runs["first_alarm"][b] == (np.flatnonzero(pred[b])[0] if pred[b].any() else -1)
+        assert runs["hit"][b] == (both.size > 0)
+        start = -1
+        if both.size:  # walk back from the first alarmed label frame
+            start = both[0]
+            while start > 0 and pred[b, start - 1]:
+                start -= 1
+        assert runs["run_start"][b] == start
+    hit = runs["hit"]
+    delay = np.mean((runs["run_start"] - runs["first_label"])[hit]) * 0.02
+    assert frame_metrics(pred, label, dt=0.02)["event_delay"] == pytest.approx(delay)
+    with pytest.raises(ValueError, match="same shape"):
+        detection_runs(pred, label[:, :5])

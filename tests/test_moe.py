@@ -29,6 +29,11 @@ def test_winner_takes_all_is_eq_11_with_ties_to_the_later_expert():
         moe.winner_takes_all([gmr, out([True], [0.5])])
     with pytest.raises(ValueError, match="at least one"):
         moe.winner_takes_all([])
+    # the deciding expert per frame, by the same rule (the tie at index 2 to vis)
+    np.testing.assert_array_equal(moe.winner_index([gmr, vis]), [0, 1, 1, 0])
+    np.testing.assert_array_equal(moe.winner_index([gmr, vis, three]), [0, 2, 1, 0])
+    with pytest.raises(ValueError, match=r"outputs\[1\]\.conf holds NaN"):
+        moe.winner_index([gmr, out([True] * 4, [0.1, np.nan, 0.1, 0.1])])
 
 
 def test_winner_takes_all_never_lets_a_nan_confidence_win():

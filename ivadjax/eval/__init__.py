@@ -26,6 +26,6 @@ from ivadjax.eval._plots import plot_episode, plot_reliability  # noqa: E402
 __all__ += ["plot_episode", "plot_reliability"]
 
 # Frame-wise and event metrics, detection delay, majority post-filter (seed 002 §IV).
-from ivadjax.eval._frame_metrics import frame_metrics, majority_filter  # noqa: E402
+from ivadjax.eval._frame_metrics import detection_runs, frame_metrics, majority_filter  # noqa: E402
 
-__all__ += ["frame_metrics", "majority_filter"]
+__all__ += ["frame_metrics", "majority_filter", "detection_runs"]

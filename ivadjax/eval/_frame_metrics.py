@@ -35,7 +35,7 @@ import numpy as np
 
 from ivadjax._checks import check_positive_int, is_concrete
 
-__all__ = ["frame_metrics", "majority_filter"]
+__all__ = ["frame_metrics", "majority_filter", "detection_runs"]
 
 
 def _as_bool_bt(name: str, x) -> np.ndarray:
@@ -49,6 +49,43 @@ def _as_bool_bt(name: str, x) -> np.ndarray:
             raise ValueError(f"{name} must be boolean (or 0/1), got values outside {{0, 1}}")
         x = x.astype(bool)
     return x
+
+
+def _runs(pred: np.ndarray, label: np.ndarray) -> dict:
+    """The detecting alarm run of each episode (checked boolean ``[B, T]`` inputs)."""
+    b = pred.shape[0]
+    hit = np.any(pred & label, axis=1)
+    first_hit = np.argmax(pred & label, axis=1)
+    idx = np.arange(pred.shape[1])
+    last_off = np.maximum.accumulate(np.where(pred, -1, idx[None]), axis=1)  # [B, T]
+    run_start = last_off[np.arange(b), first_hit] + 1
+    first_label = np.where(label.any(axis=1), np.argmax(label, axis=1), -1)
+    return {"first_label": first_label, "hit": hit, "run_start": np.where(hit, run_start, -1),
+            "first_alarm": np.where(pred.any(axis=1), np.argmax(pred, axis=1), -1)}
+
+
+def detection_runs(pred, label) -> dict:
+    """Where each episode's detecting alarm run starts (the run ``event_delay`` measures).
+
+    Args:
+        pred: ``[B, T]`` (or ``[T]``) boolean predictions, usually filtered.
+        label: ``[B, T]`` boolean ground truth.
+
+    Returns:
+        dict of int ``[B]`` arrays (``-1`` where there is none) and one bool ``[B]``:
+        ``first_label`` (the first ground-truth frame), ``first_alarm`` (the first
+        predicted frame), ``hit`` (some predicted frame is a ground-truth frame) and
+        ``run_start`` (the first frame of the run of consecutive predicted frames
+        that holds the first such frame). ``run_start < first_label`` is an alarm
+        run that began before the anomaly and lasted into it; ``event_delay`` is the
+        mean of ``(run_start - first_label) * dt`` over the hit episodes.
+    """
+    pred = _as_bool_bt("pred", pred)
+    label = _as_bool_bt("label", label)
+    if pred.shape != label.shape:
+        raise ValueError(f"pred and label must have the same shape, got {pred.shape} "
+                         f"and {label.shape}")
+    return _runs(pred, label)
 
 
 def frame_metrics(pred, label, *, dt: float) -> dict:
@@ -89,14 +126,10 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
     ev_fp = int(np.sum(alarmed & (iou <= 0.5)))
     f1_50 = 2 * ev_tp / (2 * ev_tp + ev_fp + ev_fn) if ev_tp + ev_fp + ev_fn else 1.0
     det = anomalous & alarmed
-    first_pred = np.argmax(pred, axis=1); first_gt = np.argmax(label, axis=1)
+    runs = _runs(pred, label)  # the run of alarms holding the first alarmed label frame
+    first_pred, first_gt = runs["first_alarm"], runs["first_label"]
+    hit, run_start = runs["hit"], runs["run_start"]
     delays = (first_pred - first_gt)[det] * float(dt)
-    # the run of alarms holding the first alarmed ground-truth frame, and its start
-    hit = np.any(pred & label, axis=1)
-    first_hit = np.argmax(pred & label, axis=1)
-    idx = np.arange(pred.shape[1])
-    last_off = np.maximum.accumulate(np.where(pred, -1, idx[None]), axis=1)  # [B, T]
-    run_start = last_off[np.arange(pred.shape[0]), first_hit] + 1
     event_delays = (run_start - first_gt)[hit] * float(dt)
     return {
         "accuracy": (tp + tn) / pred.size,

@@ -19,7 +19,7 @@ Experts import neither the fusion nor the gate modules.
 
 from ivadjax._types import ExpertOutput
 from ivadjax.moe._frames import abstain_before_first_frame, has_frame, hold_frames
-from ivadjax.moe._fusion import stack_outputs, winner_takes_all
+from ivadjax.moe._fusion import stack_outputs, winner_index, winner_takes_all
 from ivadjax.moe._gate import (SWEEPABLE, Gate, GateOutput, GateStream, flicker,
                                gate_calibration, gate_predict, gate_stream_init,
                                gate_stream_step, onset_weights, train_gate, train_gate_sweep)
@@ -32,7 +32,7 @@ from ivadjax.moe._visual_knn import VisualKNN, fit_visual_knn, visual_knn_detect
 
 __all__ = [
     "ExpertOutput",
-    "winner_takes_all", "stack_outputs",
+    "winner_takes_all", "winner_index", "stack_outputs",
     "Gate", "GateOutput", "train_gate", "train_gate_sweep", "SWEEPABLE", "gate_predict",
     "gate_calibration", "onset_weights", "flicker",
     "GateStream", "gate_stream_init", "gate_stream_step", "CausalGateNet",

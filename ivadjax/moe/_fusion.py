@@ -20,7 +20,7 @@ import numpy as np
 from ivadjax._checks import is_concrete
 from ivadjax._types import ExpertOutput
 
-__all__ = ["winner_takes_all", "stack_outputs"]
+__all__ = ["winner_takes_all", "winner_index", "stack_outputs"]
 
 
 def stack_outputs(outputs: Sequence[ExpertOutput]) -> ExpertOutput:
@@ -57,22 +57,35 @@ def winner_takes_all(outputs: Sequence[ExpertOutput]):
     Example:
         >>> pred, conf = winner_takes_all([gmr_out, visual_out])  # eq. 11
     """
+    pred, conf, _ = _checked_winner(outputs)
+    return pred, conf
+
+
+def winner_index(outputs: Sequence[ExpertOutput]) -> jax.Array:
+    """Which expert decides each frame under eq. 11: int32 ``[B, T]`` indices into
+    ``outputs`` (the same rule, ties and checks as :func:`winner_takes_all`)."""
+    return _checked_winner(outputs)[2]
+
+
+def _checked_winner(outputs):
     s = stack_outputs(outputs)
-    pred, conf, nan = _winner(s.pred, s.conf)
+    pred, conf, winner, nan = _winner(s.pred, s.conf)
     if is_concrete(nan) and bool(nan.any()):
         raise ValueError(f"outputs[{int(np.argmax(np.asarray(nan)))}].conf holds NaN: a NaN "
                          "confidence cannot be ranked against the other experts'")
-    return pred, conf
+    return pred, conf, winner
 
 
 @jax.jit
 def _winner(pred: jax.Array, conf: jax.Array):
-    """``[..., E]`` stacked fields -> the winner's ``pred`` and ``conf`` ``[...]``, and
-    ``[E]`` whether each expert's confidence holds NaN (one program per shape)."""
+    """``[..., E]`` stacked fields -> the winner's ``pred`` and ``conf`` ``[...]``, its
+    index ``[...]``, and ``[E]`` whether each expert's confidence holds NaN (one
+    program per shape)."""
     nan = jnp.isnan(conf)
     # Reversed argmax picks the last of equal maxima: ties to the later expert. NaN
     # ranks below every number (jnp.argmax would pick it first).
     ranked = jnp.where(nan, -jnp.inf, conf)
     winner = conf.shape[-1] - 1 - jnp.argmax(jnp.flip(ranked, axis=-1), axis=-1)
     take = lambda a: jnp.take_along_axis(a, winner[..., None], axis=-1)[..., 0]  # noqa: E731
-    return take(pred).astype(bool), take(conf), nan.reshape(-1, conf.shape[-1]).any(axis=0)
+    return (take(pred).astype(bool), take(conf), winner.astype(jnp.int32),
+            nan.reshape(-1, conf.shape[-1]).any(axis=0))
