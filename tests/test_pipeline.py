@@ -399,20 +399,23 @@ def test_stage_classifier_trains_over_the_context_mesh():
 # ---- a run that stops leaves nothing behind -----------------------------------------
 
 
-def test_discard_on_error_removes_the_temporary_run_folder(tmp_path):
+def test_staged_run_dir_removes_the_temporary_run_folder(tmp_path):
     from ivadjax.pipeline import _runs
 
-    tmp = _runs.prepare_run_dir(str(tmp_path / "run"))
     with pytest.raises(KeyboardInterrupt):
-        with _runs.discard_on_error(tmp):
+        with _runs.staged_run_dir(str(tmp_path / "run")) as tmp:
+            assert os.path.dirname(tmp) == str(tmp_path)  # beside the run, on its disk
             open(os.path.join(tmp, "half.json"), "w").close()
             raise KeyboardInterrupt
     assert os.listdir(tmp_path) == []
-    tmp = _runs.prepare_run_dir(str(tmp_path / "run"))  # success: moved, nothing to remove
-    with _runs.discard_on_error(tmp):
+    with _runs.staged_run_dir(str(tmp_path / "run")) as tmp:  # success: moved, nothing left
         open(os.path.join(tmp, "metrics.json"), "w").close()
         _runs.finish_run_dir(tmp, str(tmp_path / "run"))
     assert os.listdir(tmp_path) == ["run"] and os.listdir(tmp_path / "run") == ["metrics.json"]
+    with pytest.raises(ValueError, match="not empty"):  # checked before the block runs
+        with _runs.staged_run_dir(str(tmp_path / "run")):
+            pytest.fail("the block ran")
+    assert os.listdir(tmp_path) == ["run"]
 
 
 @pytest.mark.parametrize("error", [KeyboardInterrupt, RuntimeError])
@@ -432,15 +435,13 @@ def test_stopped_experiment_leaves_no_temporary_folder(tmp_path, monkeypatch, er
 
 def test_replacing_a_run_interrupted_between_the_moves_keeps_the_old_run(tmp_path, monkeypatch):
     """``finish_run_dir`` with an old run: when moving the new run into place fails (or
-    is interrupted), the old run is put back and, inside ``discard_on_error``, the new
+    is interrupted), the old run is put back and, inside ``staged_run_dir``, the new
     temporary folder removed: ``DIR`` holds the old run, nothing else is left."""
     from ivadjax.pipeline import _runs
 
     out = tmp_path / "run"
     out.mkdir()
     (out / "metrics.json").write_text("old")
-    tmp = _runs.prepare_run_dir(str(out), overwrite=True)
-    open(os.path.join(tmp, "metrics.json"), "w").write("new")
     real, calls = os.rename, []
 
     def rename(src, dst):
@@ -451,7 +452,8 @@ def test_replacing_a_run_interrupted_between_the_moves_keeps_the_old_run(tmp_pat
 
     monkeypatch.setattr(_runs.os, "rename", rename)
     with pytest.raises(KeyboardInterrupt):
-        with _runs.discard_on_error(tmp):
+        with _runs.staged_run_dir(str(out), overwrite=True) as tmp:
+            open(os.path.join(tmp, "metrics.json"), "w").write("new")
             _runs.finish_run_dir(tmp, str(out))
     assert os.listdir(tmp_path) == ["run"]
     assert (out / "metrics.json").read_text() == "old"

@@ -410,8 +410,7 @@ def run_experiment(out_dir: str, *, task: str = "box_grasp", seed: int = 0,
         raise ValueError("gate_tradeoff_thresholds must be one or more values in (0, 1), got "
                          f"{list(gate_tradeoff_thresholds)}")
     _check_gate_candidates(gate_candidates, gate_params, train_gate)
-    tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
-    with _runs.discard_on_error(tmp):
+    with _runs.staged_run_dir(out_dir, overwrite=overwrite) as tmp:
         clock = _Clock()
         prep = _prepare(plan, features=features, expert_params=expert_params, backbone=backbone,
                         backbone_weights=backbone_weights, backbone_input_size=backbone_input_size,

@@ -633,8 +633,7 @@ def run_patrol_study(
     from ivadjax import knn, sim
     from ivadjax._checks import check_int, check_positive_int
     from ivadjax.models import get_backbone
-    from ivadjax.pipeline._runs import (discard_on_error, finish_run_dir, prepare_run_dir,
-                                        write_json)
+    from ivadjax.pipeline._runs import finish_run_dir, staged_run_dir, write_json
 
     sizes = dict(DEFAULT_PATROL_SIZES if sizes is None else sizes)
     for name in ("bank", "validation", "test"):
@@ -652,8 +651,7 @@ def run_patrol_study(
     render_workers = check_int("render_workers", render_workers, minimum=0)
     if image_size % 32:
         raise ValueError(f"image_size must be a multiple of 32, got {image_size}")
-    tmp = prepare_run_dir(out_dir, overwrite=overwrite)
-    with discard_on_error(tmp):
+    with staged_run_dir(out_dir, overwrite=overwrite) as tmp:
         fig_dir = os.path.join(tmp, "figures")
         os.makedirs(fig_dir, exist_ok=True)
         t_start = time.perf_counter()

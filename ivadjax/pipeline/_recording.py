@@ -408,7 +408,6 @@ def run_recording_experiment(
                     "voraus" if source == "voraus" else "recording")
     feats = task_features(task, features)
 
-    tmp = _runs.prepare_run_dir(out_dir, overwrite=overwrite)
     key = jax.random.key(seed)
     seconds: dict = {}
     t0 = time.perf_counter()
@@ -420,7 +419,7 @@ def run_recording_experiment(
         t0 = now
         log(f"[{task}] {stage}: {seconds[stage]:.1f} s")
 
-    with _runs.discard_on_error(tmp):
+    with _runs.staged_run_dir(out_dir, overwrite=overwrite) as tmp:
         # -- 1. the recording
         if simulate is not None:
             if recording is None:

@@ -33,7 +33,7 @@ import numpy as np
 from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
 
 __all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "run_dir_taken",
-           "check_out_dir", "prepare_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
+           "check_out_dir", "prepare_run_dir", "staged_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
 
 RUN_FORMAT = 1
 
@@ -106,8 +106,8 @@ def check_out_dir(out_dir: str, overwrite: bool, *, name: str = "out_dir") -> st
 
 
 def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
-    """A fresh temporary folder beside ``out_dir`` to write a run into (write it inside
-    :func:`discard_on_error`, then move it with :func:`finish_run_dir`).
+    """A fresh temporary folder beside ``out_dir`` to write a run into (most callers
+    want :func:`staged_run_dir`, which also removes it when the writing fails).
 
     Raises:
         ValueError: ``out_dir`` is a file, or exists and is not empty and ``overwrite``
@@ -120,10 +120,18 @@ def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
 
 
 @contextlib.contextmanager
-def discard_on_error(tmp: str):
-    """Removes the temporary run folder ``tmp`` when the block raises (an interrupt
-    included), then raises again: a run that stops leaves neither a half-written run
-    nor its temporary folder. After :func:`finish_run_dir` there is nothing to remove."""
+def staged_run_dir(out_dir: str, *, overwrite: bool = False):
+    """The temporary folder of :func:`prepare_run_dir`, for the block to write a run
+    into and to move with :func:`finish_run_dir` at its end.
+
+    When the block raises (an interrupt included) the folder is removed and the error
+    raised again: a run that stops leaves neither a half-written run nor its
+    temporary folder. After :func:`finish_run_dir` there is nothing to remove.
+
+    Raises:
+        ValueError: as :func:`prepare_run_dir`, before the block runs.
+    """
+    tmp = prepare_run_dir(out_dir, overwrite=overwrite)
     try:
         yield tmp
     except BaseException:
