@@ -56,12 +56,12 @@ def early_runs(outputs: dict, windows: dict, *, kind: str = None) -> dict:
     label, anomaly, dt = outputs["label"], outputs["anomaly"], float(outputs["dt"])
     experts = [ExpertOutput(*(jnp.asarray(outputs[f"{n}.{f}"]) for f in ExpertOutput._fields))
                for n in names]
-    raw = {n: np.asarray(outputs[f"{n}.pred"], bool) for n in names}
-    wta_pred, _ = moe.winner_takes_all(experts)
-    winner = np.asarray(moe.winner_index(experts))
-    methods = {"wta": (np.asarray(wta_pred), {n: winner == i for i, n in enumerate(names)})}
-    for n in names:
-        methods[n] = (raw[n], {n: np.ones_like(raw[n])})
+    raw = np.stack([np.asarray(outputs[f"{n}.pred"], bool) for n in names])  # [E, B, T]
+    winner = np.asarray(moe.winner_index(experts))  # [B, T]
+    wta_pred = np.take_along_axis(raw, winner[None], axis=0)[0]  # eq. 11's decision
+    methods = {"wta": (wta_pred, {n: winner == i for i, n in enumerate(names)})}
+    for i, n in enumerate(names):
+        methods[n] = (raw[i], {n: np.ones_like(raw[i])})
     out = {}
     for m, (pred, decides) in methods.items():
         if m not in windows:

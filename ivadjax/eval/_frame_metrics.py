@@ -51,6 +51,16 @@ def _as_bool_bt(name: str, x) -> np.ndarray:
     return x
 
 
+def _pred_and_label(pred, label):
+    """Both as boolean ``[B, T]`` arrays of one shape (named errors otherwise)."""
+    pred = _as_bool_bt("pred", pred)
+    label = _as_bool_bt("label", label)
+    if pred.shape != label.shape:
+        raise ValueError(f"pred and label must have the same shape, got {pred.shape} "
+                         f"and {label.shape}")
+    return pred, label
+
+
 def _runs(pred: np.ndarray, label: np.ndarray) -> dict:
     """The detecting alarm run of each episode (checked boolean ``[B, T]`` inputs)."""
     b = pred.shape[0]
@@ -80,12 +90,7 @@ def detection_runs(pred, label) -> dict:
         run that began before the anomaly and lasted into it; ``event_delay`` is the
         mean of ``(run_start - first_label) * dt`` over the hit episodes.
     """
-    pred = _as_bool_bt("pred", pred)
-    label = _as_bool_bt("label", label)
-    if pred.shape != label.shape:
-        raise ValueError(f"pred and label must have the same shape, got {pred.shape} "
-                         f"and {label.shape}")
-    return _runs(pred, label)
+    return _runs(*_pred_and_label(pred, label))
 
 
 def frame_metrics(pred, label, *, dt: float) -> dict:
@@ -102,11 +107,7 @@ def frame_metrics(pred, label, *, dt: float) -> dict:
         counts ``episodes, anomalous, detected, missed, false_alarms,
         early_false_alarms`` (definitions in the module docstring).
     """
-    pred = _as_bool_bt("pred", pred)
-    label = _as_bool_bt("label", label)
-    if pred.shape != label.shape:
-        raise ValueError(f"pred and label must have the same shape, got {pred.shape} "
-                         f"and {label.shape}")
+    pred, label = _pred_and_label(pred, label)
     if not (isinstance(dt, numbers.Real) and not isinstance(dt, bool) and math.isfinite(dt)
             and dt > 0):
         raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")

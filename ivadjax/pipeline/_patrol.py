@@ -588,7 +588,7 @@ def run_patrol_study(
     """Seed 001's study (Tables 2-4, Fig. 3) on simulated patrols, into ``out_dir``.
 
     Args:
-        out_dir: the run folder (written atomically; see ``prepare_run_dir``).
+        out_dir: the run folder (written atomically; see ``staged_run_dir``).
         seed: seed of the patrols, random backbones and coresets (the keys of a
             backbone and of its coreset follow from the seed and the backbone's name).
         sizes: patrols per split: ``bank`` (normal only), ``validation`` (mixed, the

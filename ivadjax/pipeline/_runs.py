@@ -33,7 +33,7 @@ import numpy as np
 from ivadjax.pipeline._serialize import atomic_write_bytes, load_tree, save_tree
 
 __all__ = ["Run", "save_run", "load_run", "score_run", "RUN_FORMAT", "run_dir_taken",
-           "check_out_dir", "prepare_run_dir", "staged_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
+           "check_out_dir", "staged_run_dir", "finish_run_dir", "save_expert_outputs", "load_expert_outputs", "write_results"]
 
 RUN_FORMAT = 1
 
@@ -105,33 +105,24 @@ def check_out_dir(out_dir: str, overwrite: bool, *, name: str = "out_dir") -> st
     return out_dir
 
 
-def prepare_run_dir(out_dir: str, *, overwrite: bool = False) -> str:
-    """A fresh temporary folder beside ``out_dir`` to write a run into (most callers
-    want :func:`staged_run_dir`, which also removes it when the writing fails).
-
-    Raises:
-        ValueError: ``out_dir`` is a file, or exists and is not empty and ``overwrite``
-            is False (:func:`check_out_dir`).
-    """
-    out_dir = check_out_dir(out_dir, overwrite)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    return tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(out_dir)}.tmp-")
-
-
 @contextlib.contextmanager
 def staged_run_dir(out_dir: str, *, overwrite: bool = False):
-    """The temporary folder of :func:`prepare_run_dir`, for the block to write a run
-    into and to move with :func:`finish_run_dir` at its end.
+    """A fresh temporary folder beside ``out_dir`` (on its disk, so that the final move
+    is a rename), for the block to write a run into and to move with
+    :func:`finish_run_dir` at its end.
 
     When the block raises (an interrupt included) the folder is removed and the error
     raised again: a run that stops leaves neither a half-written run nor its
     temporary folder. After :func:`finish_run_dir` there is nothing to remove.
 
     Raises:
-        ValueError: as :func:`prepare_run_dir`, before the block runs.
+        ValueError: before the block runs, when ``out_dir`` is a file, or exists and
+            is not empty and ``overwrite`` is False (:func:`check_out_dir`).
     """
-    tmp = prepare_run_dir(out_dir, overwrite=overwrite)
+    out_dir = check_out_dir(out_dir, overwrite)
+    parent = os.path.dirname(out_dir)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(dir=parent, prefix=f".{os.path.basename(out_dir)}.tmp-")
     try:
         yield tmp
     except BaseException:
@@ -183,7 +174,7 @@ def save_run(run_dir: str, *, task: str, experts: Mapping[str, Any], gate, conte
     """Writes the fitted parts and the manifest into ``run_dir`` (an existing folder).
 
     Args:
-        run_dir: the folder (from :func:`prepare_run_dir`).
+        run_dir: the folder (from :func:`staged_run_dir`).
         task: the task's name.
         experts: ``{name: fitted model}`` in registry order (calibrated).
         gate: the learned gate (or ``None``).
