@@ -159,12 +159,13 @@ class _Features:
         return [p.reshape(1, 2, 2, 8), g[None]]
 
 
-@pytest.fixture(scope="module")
-def visual_parts(synthetic_run):  # noqa: F811
-    """A run with GMR, visual k-NN and stage classifier from synthetic parts (no
-    simulation, no backbone): its payload, the stand-in backbone, and one execution with
-    camera frames every 3 steps from step 2."""
-    from ivadjax.moe._stage import stage_classifier_init
+@pytest.fixture(scope="module", params=["cnn", "backbone"])
+def visual_parts(synthetic_run, request):  # noqa: F811
+    """A run with GMR, visual k-NN and stage classifier (its CNN, or its head over the
+    backbone's global descriptor) from synthetic parts (no simulation, no backbone):
+    its payload, the stand-in backbone, and one execution with camera frames every 3
+    steps from step 2."""
+    from ivadjax.moe._stage import stage_classifier_init, stage_head_init
 
     rng = np.random.default_rng(0)
     feats = _Features()
@@ -173,9 +174,16 @@ def visual_parts(synthetic_run):  # noqa: F811
     bank = knn.build_bank(np.stack(bp), np.stack(bg))
     vis = moe.VisualKNN(bank=bank, threshold=jnp.float32(0.05), alpha=jnp.float32(2.0), k=3,
                         top_images=4, refine=2)
-    stage = moe.StageExpert(model=stage_classifier_init(jax.random.key(1), 2, image_size=16,
-                                                        widths=(4, 8), embed_dim=4, hidden=8),
-                            image_size=16)
+    if request.param == "cnn":
+        stage = moe.StageExpert(model=stage_classifier_init(jax.random.key(1), 2, image_size=16,
+                                                            widths=(4, 8), embed_dim=4,
+                                                            hidden=8), image_size=16)
+    else:
+        head = stage_head_init(jax.random.key(1), 2, 5, embed_dim=4, hidden=8)
+        head = head.replace(params=jax.tree.map(  # larger weights: the stages differ
+            lambda a: 3.0 * a + 0.5 * jax.random.normal(jax.random.key(4), a.shape),
+            head.params))
+        stage = moe.StageExpert(model=head, backbone=("stand_in", 16))
     # a gate with random (not trained) parameters: non-uniform weights, a threshold scale
     # per GMR group, a slope per expert
     names = ("gmr_force", "visual_knn", "stage_classifier")
@@ -210,6 +218,9 @@ def test_visual_run_jax_numpy_onnx_agree_frame_by_frame(visual_parts):
     manifest, params, arrays, feats, ep, images = visual_parts
     assert params["conformal_visual_knn_threshold"] == 0.06  # from the calibration
     fs = make_frame_step(manifest, arrays)
+    # the head reads the k-NN expert's global descriptor: no image input of its own
+    head = manifest["fused"]["stage_classifier"]["encoder"] == "backbone"
+    assert ("image" in fs.input_names) != head and "global_features" in fs.input_names
     opts = ort.SessionOptions()
     opts.log_severity_level = 3
     graph = ort.InferenceSession(frame_onnx_bytes(manifest, arrays), opts,

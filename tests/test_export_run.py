@@ -78,6 +78,29 @@ def test_numpy_stage_cnn_matches_flax():
                                    want[b], atol=1e-4)
 
 
+def test_numpy_stage_head_matches_flax():
+    from ivadjax.deploy._fused import StageHeadNP
+    from ivadjax.moe._stage import stage_classifier_apply, stage_head_init
+
+    model = stage_head_init(jax.random.key(0), num_skills=3, feature_dim=6, embed_dim=4,
+                            hidden=8)
+    g = np.random.default_rng(2).normal(size=(4, 6)).astype(np.float32)
+    g /= np.linalg.norm(g, axis=-1, keepdims=True)
+    skill = np.array([0, 2, 1, 2], np.int32)
+    want = np.asarray(stage_classifier_apply(model, jnp.asarray(g), jnp.asarray(skill)))
+    head = StageHeadNP(unflatten(_flatten(model.params, "s"), "s"))
+    for b in range(4):
+        np.testing.assert_allclose(head(g[b], int(skill[b])), want[b], atol=1e-5)
+    # the input scaling: features * sqrt(G), then the dense layers in float64
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), model.params)
+    x = np.concatenate([g[1] * np.sqrt(6.0), p["skill_embed"]["embedding"][2]])
+    h = x @ p["fc1"]["kernel"] + p["fc1"]["bias"]
+    h = 0.5 * h * (1 + np.tanh(np.sqrt(2 / np.pi) * (h + 0.044715 * h ** 3)))
+    h = h * (1 + p["skill_embed"]["embedding"][2] @ p["skill_gate"]["kernel"]
+             + p["skill_gate"]["bias"])
+    np.testing.assert_allclose(h @ p["fc2"]["kernel"] + p["fc2"]["bias"], want[1], atol=1e-5)
+
+
 def _steps(rt, ep):
     return [rt.score_episode(np.asarray(ep.features[b]), np.asarray(ep.skill[b]),
                              np.asarray(ep.phase[b])) for b in range(ep.num_episodes)]

@@ -307,6 +307,85 @@ def test_stage_expert_trains_on_the_shared_trainer_and_resumes(tmp_path):
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-6)
 
 
+class _MeanColour:
+    """A stand-in backbone: the unit-norm mean colour of a frame (plus a constant) as
+    its global descriptor; counts its calls."""
+
+    def __init__(self, name="mean_colour", input_size=16):
+        self.name, self.input_size, self.calls = name, input_size, 0
+
+    def extract(self, images):
+        self.calls += 1
+        x = np.asarray(images, np.float32).mean(axis=(1, 2)) / 255.0
+        g = np.concatenate([x, np.full((len(x), 1), 0.2, np.float32)], -1)
+        return None, jnp.asarray(g / np.linalg.norm(g, axis=-1, keepdims=True))
+
+
+def test_stage_head_over_backbone_descriptors_learns_and_reuses_them(tmp_path):
+    """encoder='backbone': a head over a frozen backbone's descriptors learns the stage
+    the colour gives away; the descriptors the visual k-NN scoring keeps are reused
+    (the backbone does not run again); scoring needs the same backbone."""
+    from ivadjax._types import Episodes
+    from ivadjax.moe._stage_expert import _stage_probs
+
+    b, t, tf = 8, 12, 6
+    fidx = np.arange(0, t, 2, dtype=np.int32)
+    phase = np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1))
+    label = np.zeros((b, t), bool)
+    label[::2, 8:] = True
+    target = moe.stage_targets(phase, label)[:, fidx]
+    colours = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255]], np.uint8)
+    frames = np.broadcast_to(colours[target][:, :, None, None, :], (b, tf, 16, 16, 3)).copy()
+    ep = Episodes(features=np.zeros((b, t, 2), np.float32), phase=phase,
+                  skill=np.zeros((b, t), np.int32), label=label, anomaly=np.zeros(b, np.int32),
+                  frames=frames, frame_index=fidx, feature_names=("x", "y"), skill_names=("s",))
+    bb = _MeanColour()
+    expert = moe.fit_stage_expert(ep, key=jax.random.key(1), encoder="backbone", backbone=bb,
+                                  epochs=30, batch_size=8, learning_rate=1e-2, patience=30)
+    assert expert.model.encoder == "backbone" and expert.backbone == ("mean_colour", 16)
+    g = moe.frame_globals(bb, ep)  # kept from the fit: no new backbone call
+    calls = bb.calls
+    assert g.shape == (b, tf, 4) and calls > 0
+    probs = np.asarray(_stage_probs(expert.model, jnp.asarray(g.reshape(-1, 4)),
+                                    np.zeros(b * tf, np.int32)))
+    assert np.mean(probs.argmax(-1) == target.reshape(-1)) >= 0.9
+    out = moe.stage_expert_detect(expert, ep, backbone=bb)
+    assert bb.calls == calls  # the same frame array: its descriptors are reused
+    # a copy of the frames is another array: the backbone runs, with the same result
+    ep2 = ep.replace(frames=frames.copy())
+    out2 = moe.stage_expert_detect(expert, ep2, backbone=bb)
+    assert bb.calls > calls
+    np.testing.assert_allclose(np.asarray(out2.conf), np.asarray(out.conf), atol=1e-6)
+    # a subset taken by take_episodes keeps the rows of its parent's descriptors
+    from ivadjax.pipeline import take_episodes
+    calls = bb.calls
+    sub = take_episodes(ep, np.array([5, 1, 2]))
+    np.testing.assert_array_equal(moe.frame_globals(bb, sub), g[[5, 1, 2]])
+    out_sub = moe.stage_expert_detect(expert, sub, backbone=bb)
+    assert bb.calls == calls
+    np.testing.assert_array_equal(np.asarray(out_sub.conf), np.asarray(out.conf)[[5, 1, 2]])
+    # eqs. 9-10 at the camera frames: an anomaly exactly where 'unsatisfied' is the stage
+    assert np.mean(np.asarray(out.pred)[:, fidx] == (target == 2)) >= 0.9
+    # saved and loaded back (no pickle): the same expert, the same decisions
+    from ivadjax.pipeline._serialize import load_tree, save_tree
+    save_tree(str(tmp_path / "stage.npz"), expert)
+    back = load_tree(str(tmp_path / "stage.npz"))
+    assert back.backbone == expert.backbone and back.model.encoder == "backbone"
+    out3 = moe.stage_expert_detect(back, ep, backbone=bb)
+    np.testing.assert_array_equal(np.asarray(out3.conf), np.asarray(out.conf))
+    with pytest.raises(ValueError, match="backbone is needed"):
+        moe.stage_expert_detect(expert, ep)
+    with pytest.raises(ValueError, match="backbone must be the one"):
+        moe.stage_expert_detect(expert, ep, backbone=_MeanColour(input_size=32))
+    with pytest.raises(ValueError, match="encoder"):
+        moe.fit_stage_expert(ep, key=jax.random.key(1), encoder="vit")
+    with pytest.raises(ValueError, match="backbone must be an ivadjax.models.Backbone"):
+        moe.fit_stage_expert(ep, key=jax.random.key(1), encoder="backbone")
+    with pytest.raises(ValueError, match=r"global descriptors \[B, G\]"):
+        moe.stage_classifier_apply(expert.model, np.zeros((2, 8, 8, 3), np.float32),
+                                   np.zeros(2, np.int32))
+
+
 class _StubBackbone:
     def extract(self, images):  # never reached: the checks come first
         raise AssertionError("extract called")

@@ -323,6 +323,30 @@ def test_selection_rule_prefers_accuracy_then_earliness():
     assert _choose([row(0.90, 0.1, 3), row(0.90, 0.1, 1)]) == 1
     # no detection at all (NaN delay) counts as latest
     assert _choose([row(0.90, float("nan")), row(0.899, 0.5)]) == 1
+    # a wider tolerance lets the earlier setting win
+    assert _choose([row(0.90, 0.30), row(0.885, 0.10)]) == 0
+    assert _choose([row(0.90, 0.30), row(0.885, 0.10)], 0.02) == 1
+
+
+def test_selection_tolerance_is_one_validation_episode_of_the_criterion():
+    from ivadjax.eval import frame_metrics
+    from ivadjax.pipeline._experiment import CRITERION_TOLERANCE, criterion_tolerance
+
+    # n anomalous episodes, all detected, and normal ones; one lone false frame in a
+    # normal episode: the criterion (mean of F1 and F1@50) drops by about the tolerance
+    n, t = 15, 40
+    label = np.zeros((n + 5, t), bool)
+    label[:n, 20:] = True
+    one_spurious = label.copy()
+    one_spurious[n, 5] = True
+    crit = [0.5 * (m["f1"] + m["f1_at_50"])
+            for m in (frame_metrics(p, label, dt=0.1) for p in (label, one_spurious))]
+    step = crit[0] - crit[1]
+    tol = criterion_tolerance(n)
+    assert 0.8 * step < tol < 1.2 * step
+    # large splits keep the floor; no anomalous episode: the floor
+    assert criterion_tolerance(1000) == CRITERION_TOLERANCE
+    assert criterion_tolerance(0) == CRITERION_TOLERANCE
 
 
 def test_each_method_gets_the_window_its_validation_decisions_favour():
@@ -366,6 +390,22 @@ def test_decision_threshold_is_chosen_on_validation(synthetic_fit):
                     candidates={"decision_threshold": [1.5]})
 
 
+def _tiny_framed_episodes():
+    """Four episodes of 6 frames with random 8x8 camera frames at frames 0, 2 and 4, one
+    skill; the even episodes anomalous from frame 3."""
+    b, t = 4, 6
+    rng = np.random.default_rng(0)
+    label = np.zeros((b, t), bool)
+    label[::2, 3:] = True
+    return Episodes(features=np.zeros((b, t, 2), np.float32),
+                    phase=np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1)),
+                    skill=np.zeros((b, t), np.int32), label=label,
+                    anomaly=np.zeros(b, np.int32),
+                    frames=rng.integers(0, 256, (b, 3, 8, 8, 3), dtype=np.uint8),
+                    frame_index=np.array([0, 2, 4], np.int32), feature_names=("x", "y"),
+                    skill_names=("s",))
+
+
 def test_stage_classifier_trains_over_the_context_mesh():
     """The registered stage classifier trains over ``Context.mesh`` (what
     ``run_experiment(devices=N)`` sets): its parameters come back placed on that
@@ -375,16 +415,7 @@ def test_stage_classifier_trains_over_the_context_mesh():
 
     from ivadjax._mesh import make_mesh
 
-    b, t = 4, 6
-    rng = np.random.default_rng(0)
-    label = np.zeros((b, t), bool)
-    label[::2, 3:] = True
-    ep = Episodes(features=np.zeros((b, t, 2), np.float32),
-                  phase=np.tile(np.linspace(0, 1, t, dtype=np.float32), (b, 1)),
-                  skill=np.zeros((b, t), np.int32), label=label, anomaly=np.zeros(b, np.int32),
-                  frames=rng.integers(0, 256, (b, 3, 8, 8, 3), dtype=np.uint8),
-                  frame_index=np.array([0, 2, 4], np.int32), feature_names=("x", "y"),
-                  skill_names=("s",))
+    ep = _tiny_framed_episodes()
     fit = P.get_expert("stage_classifier").fit
     kw = dict(key=jax.random.key(0), image_size=8, epochs=2, batch_size=4, progress=None)
     mesh = make_mesh(1)
@@ -394,6 +425,32 @@ def test_stage_classifier_trains_over_the_context_mesh():
         assert isinstance(a.sharding, NamedSharding) and a.sharding.mesh == mesh
         assert not isinstance(c.sharding, NamedSharding)
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-5, atol=1e-6)
+
+
+def test_registered_stage_classifier_reads_the_context_backbone():
+    """With ``encoder='backbone'`` the registry's stage classifier fits its head on the
+    context's backbone and scores through it; without that backbone it says so."""
+    import types
+
+    ep = _tiny_framed_episodes()
+    calls = []
+
+    def extract(x):
+        calls.append(len(x))
+        g = np.asarray(x, np.float32).mean(axis=(1, 2)) + 1.0
+        return None, g / np.linalg.norm(g, axis=-1, keepdims=True)
+
+    bb = types.SimpleNamespace(name="colour", input_size=8, extract=extract)
+    spec = P.get_expert("stage_classifier")
+    ctx = CTX._replace(backbone=bb)
+    model = spec.fit({"stage_train": ep}, key=jax.random.key(0), context=ctx,
+                     encoder="backbone", epochs=2, batch_size=4, progress=None)
+    assert model.backbone == ("colour", 8) and model.model.encoder == "backbone"
+    assert len(calls) == 1 and calls[0] >= 4 * 3  # one batch of every camera frame
+    out = spec.score(model, ep, context=ctx).output
+    assert np.asarray(out.pred).shape == (4, 6) and len(calls) == 1  # reused, not rerun
+    with pytest.raises(ValueError, match="backbone is needed"):
+        spec.score(model, ep, context=CTX)
 
 
 # ---- a run that stops leaves nothing behind -----------------------------------------

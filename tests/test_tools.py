@@ -57,3 +57,31 @@ def test_alarm_runs_finds_the_runs_that_begin_before_the_onset(tmp_path, capsys)
     assert "episode   0 k1" in capsys.readouterr().out
     assert tool.main([str(tmp_path / "missing")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_stage_encoders_names_a_bad_task(capsys):
+    tool = _tool("stage_encoders")
+    assert tool.main(["no_such_task"]) == 2
+    assert "no_such_task" in capsys.readouterr().err
+
+
+def test_replot_tradeoff_draws_the_saved_curves_and_keeps_an_existing_file(tmp_path, capsys):
+    tool = _tool("replot_tradeoff")
+    run = tmp_path / "pour"
+    run.mkdir()
+    assert tool.main([str(run), "--out", str(tmp_path / "a.png")]) == 2
+    assert "metrics.json not found" in capsys.readouterr().err
+    (run / "metrics.json").write_text(json.dumps({"gate": {}}))
+    assert tool.main([str(run), "--out", str(tmp_path / "a.png")]) == 2
+    assert "no 'tradeoff' curves" in capsys.readouterr().err
+    curve = {"threshold": [0.3, 0.5], "event_delay": [0.1, None],
+             "false_alarms_per_normal": [0.2, 0.0]}
+    (run / "metrics.json").write_text(json.dumps({"tradeoff": {"gate": curve, "wta": curve}}))
+    out = tmp_path / "a.png"
+    assert tool.main([str(run), "--out", str(out)]) == 0
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+    assert tool.main([str(run), "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err and out.read_bytes() == data
+    assert tool.main([str(run), "--out", str(out), "--overwrite"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "pour"]  # no temporary left

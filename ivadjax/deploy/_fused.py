@@ -30,7 +30,7 @@ from ivadjax.deploy._runtime import RuntimeOutput, _factor, _score_core_full, co
 
 __all__ = ["FusedRuntime", "FusedStep", "gelu", "causal_gate_logits", "stage_logits",
            "two_stage_score", "box_filter", "box_filter_matrix", "unflatten", "TwoStageSearch",
-           "StageCNN", "STEP_GRAPH"]
+           "StageCNN", "StageHeadNP", "STEP_GRAPH"]
 
 # The fused export's operator parameters (not covered by the content hash).
 FUSED_PARAMETERS = ("decision_threshold", "window", "gmr_thresholds", "gmr_thresholds_shape",
@@ -295,6 +295,26 @@ class StageCNN:
         return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
 
 
+class StageHeadNP:
+    """``ivadjax.moe.StageHead`` in numpy (float32, as the flax network computes): a
+    backbone's global descriptor ``[G]`` and a skill -> logits ``[3]``."""
+
+    def __init__(self, params: Mapping):
+        f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
+        self._embed = f(params["skill_embed"]["embedding"])
+        self._fc1 = (f(params["fc1"]["kernel"]), f(params["fc1"]["bias"]))
+        self._gate = (f(params["skill_gate"]["kernel"]), f(params["skill_gate"]["bias"]))
+        self._fc2 = (f(params["fc2"]["kernel"]), f(params["fc2"]["bias"]))
+
+    def __call__(self, global_features, skill: int):
+        g = np.asarray(global_features, np.float32)
+        x = g * np.sqrt(np.float32(g.shape[-1]))
+        emb = self._embed[skill]
+        h = gelu(np.concatenate([x, emb]) @ self._fc1[0] + self._fc1[1])
+        h = h * (1.0 + emb @ self._gate[0] + self._gate[1])
+        return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
+
+
 def stage_output(probs, phase, *, pre_until, effect_from) -> RuntimeOutput:
     """Eqs. 9-10 for one frame (``ivadjax.moe.stage_output``)."""
     expected = np.array([phase < effect_from, phase >= pre_until, False])
@@ -459,9 +479,12 @@ class FusedRuntime:
                 self._sessions["backbone"] = _session(self._onnx_paths["backbone"])
         if "stage_classifier" in self.experts:
             c = cfg["stage_classifier"]
+            self._stage_head = c.get("encoder", "cnn") == "backbone"
             if "stage" not in shared:
-                shared["stage"] = StageCNN(unflatten(self._arrays, "stage"),
-                                           num_convs=len(c["widths"]))
+                shared["stage"] = (StageHeadNP(unflatten(self._arrays, "stage"))
+                                   if self._stage_head else
+                                   StageCNN(unflatten(self._arrays, "stage"),
+                                            num_convs=len(c["widths"])))
             self._stage_net = shared["stage"]
             self._stage_cfg = c
 
@@ -511,7 +534,9 @@ class FusedRuntime:
             out["visual_knn"] = self._knn_search.score(patches, glob)
         if "stage_classifier" in self.experts:
             c = self._stage_cfg
-            logits = self._stage_net(image, skill)
+            # the head reads the descriptor the k-NN search used (an export checks both
+            # experts are there)
+            logits = self._stage_net(glob if self._stage_head else image, skill)
             out["stage_classifier"] = stage_output(_softmax(logits), phase,
                                                    pre_until=c["pre_until"],
                                                    effect_from=c["effect_from"])

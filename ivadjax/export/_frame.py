@@ -313,16 +313,21 @@ def make_frame_step(manifest: Mapping[str, Any], arrays: Mapping[str, np.ndarray
         gh, gw = (int(x) for x in v["grid"])
         bh = jnp.asarray(box_filter_matrix(gh, int(v["refine"])), jnp.float32)
         bw = jnp.asarray(box_filter_matrix(gw, int(v["refine"])), jnp.float32)
+    stage_head = stage and cfg["stage_classifier"].get("encoder", "cnn") == "backbone"
     if stage:
         c = cfg["stage_classifier"]
-        from ivadjax.moe import StageClassifier
+        from ivadjax.moe import StageClassifier, StageHead
 
-        stage_net = StageClassifier(int(c["num_skills"]), tuple(c["widths"]),
-                                    int(c["embed_dim"]), int(c["hidden"]))
+        if stage_head:  # over the global descriptor the visual k-NN expert also reads
+            stage_net = StageHead(int(c["num_skills"]), int(c["embed_dim"]), int(c["hidden"]))
+        else:
+            stage_net = StageClassifier(int(c["num_skills"]), tuple(c["widths"]),
+                                        int(c["embed_dim"]), int(c["hidden"]))
         stage_params = f32(unflatten(arrays, "stage"))
         pre_until, effect_from = float(c["pre_until"]), float(c["effect_from"])
     input_names = ("features", "skill", "phase", "has_image") + (
-        ("patches", "global_features") if knn else ()) + (("image",) if stage else ())
+        ("patches", "global_features") if knn else ()) + (
+        ("image",) if stage and not stage_head else ())
 
     def init() -> FrameState:
         return FrameState(
@@ -345,8 +350,8 @@ def make_frame_step(manifest: Mapping[str, Any], arrays: Mapping[str, np.ndarray
             m = bh @ (1.0 - jnp.mean(best, axis=-1)).reshape(gh, gw) @ bw.T
             score = jnp.max(m)
         if stage:
-            logits = stage_net.apply({"params": stage_params}, frame.image[None],
-                                     frame.skill[None])[0]
+            x = frame.global_features if stage_head else frame.image
+            logits = stage_net.apply({"params": stage_params}, x[None], frame.skill[None])[0]
             row = _stage_row(jax.nn.softmax(logits), frame.phase, pre_until, effect_from)
         return score, row
 

@@ -219,10 +219,13 @@ def _knn_part(model, backbone, cfg, arrays, params, coreset_ratio, key):
 def _stage_part(expert, cfg, arrays):
     m = expert.model
     arrays.update(_flatten(m.params, "stage"))
-    cfg["stage_classifier"] = {"image_size": int(expert.image_size), "widths": list(m.widths),
-                               "embed_dim": int(m.embed_dim), "hidden": int(m.hidden),
-                               "num_skills": int(m.num_skills), "pre_until": _PRE_UNTIL,
-                               "effect_from": _EFFECT_FROM}
+    c = {"encoder": m.encoder, "embed_dim": int(m.embed_dim), "hidden": int(m.hidden),
+         "num_skills": int(m.num_skills), "pre_until": _PRE_UNTIL, "effect_from": _EFFECT_FROM}
+    if m.encoder == "backbone":  # reads the visual k-NN expert's global descriptors
+        c["backbone"] = list(expert.backbone)
+    else:
+        c.update(image_size=int(expert.image_size), widths=list(m.widths))
+    cfg["stage_classifier"] = c
 
 
 def _gate_part(gate, cfg, arrays):
@@ -292,7 +295,17 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
     elif coreset_ratio is not None:
         raise ValueError("coreset_ratio needs a run with a visual k-NN expert")
     if "stage_classifier" in run.experts:
-        _stage_part(run.experts["stage_classifier"], cfg, arrays)
+        stage = run.experts["stage_classifier"]
+        if stage.model.encoder == "backbone":
+            if "visual_knn" not in run.experts:
+                raise ValueError("a stage classifier over backbone descriptors exports with "
+                                 "the visual k-NN expert, whose backbone graph it shares; "
+                                 "this run has none")
+            bb = run.context.backbone
+            if (str(bb.name), int(bb.input_size)) != tuple(stage.backbone):
+                raise ValueError(f"the stage classifier reads backbone {tuple(stage.backbone)}"
+                                 f" but the run's backbone is {(bb.name, bb.input_size)}")
+        _stage_part(stage, cfg, arrays)
     _gate_part(run.gate, cfg, arrays)
     if feature_names is None:
         raise ValueError("a fused export needs the run's GMR expert (its feature names)")

@@ -4,10 +4,16 @@ Camera frames come at a lower rate than physics (``Episodes.frame_index`` says a
 which frame each was taken); an expert's per-image result is held until the next
 image (:func:`hold_frames`), so the decision at frame t uses no later image. Before
 the first image a visual expert abstains (:func:`abstain_before_first_frame`).
+
+Both visual experts can read one backbone's global descriptors of the same frames
+(:func:`frame_globals`); the descriptors that one computes are kept for the other
+(a few recent frame arrays, by identity), so the backbone runs once per frame.
 """
 
 from __future__ import annotations
 
+import collections
+import weakref
 from typing import Callable
 
 import numpy as np
@@ -16,7 +22,11 @@ from ivadjax._checks import check_episodes
 from ivadjax._types import Episodes
 
 __all__ = ["hold_frames", "has_frame", "abstain_before_first_frame", "episode_frames",
-           "batched"]
+           "batched", "frame_globals", "remember_globals", "carry_globals"]
+
+# id(episodes.frames) -> (weakref to that array, the backbone, globals [B, Tf, G])
+_GLOBALS: "collections.OrderedDict" = collections.OrderedDict()
+_KEEP = 8
 
 
 def episode_frames(episodes: Episodes, name: str = "episodes"):
@@ -110,3 +120,53 @@ def batched(fn: Callable, x, batch: int, desc: str = None, pad: bool = True) -> 
     if outs and isinstance(outs[0], tuple):
         return tuple(np.concatenate(c) for c in zip(*outs))
     return np.concatenate(outs)
+
+
+def remember_globals(backbone, episodes: Episodes, globals_) -> None:
+    """Keeps ``backbone``'s global descriptors ``[B, Tf, G]`` of ``episodes.frames``
+    for :func:`frame_globals` (the latest few frame arrays; an entry goes with its
+    array)."""
+    frames = episodes.frames
+    try:
+        ref = weakref.ref(frames)
+    except TypeError:  # an array type without weak references: not kept
+        return
+    key = id(frames)
+    _GLOBALS[key] = (ref, backbone, np.asarray(globals_, np.float32))
+    _GLOBALS.move_to_end(key)
+    while len(_GLOBALS) > _KEEP:
+        _GLOBALS.popitem(last=False)
+
+
+def _kept(episodes: Episodes):
+    """The ``(weakref, backbone, globals)`` kept for ``episodes.frames``, or None."""
+    hit = _GLOBALS.get(id(episodes.frames))
+    return hit if hit is not None and hit[0]() is episodes.frames else None
+
+
+def carry_globals(episodes: Episodes, subset: Episodes, index) -> None:
+    """Keeps for ``subset`` (the episodes of ``episodes`` at ``index``, an int array or
+    boolean mask over B) the rows of what is kept for ``episodes``, if anything."""
+    hit = _kept(episodes)
+    if hit is not None:
+        remember_globals(hit[1], subset, hit[2][np.asarray(index)])
+
+
+def frame_globals(backbone, episodes: Episodes, *, batch_size: int = 32,
+                  desc: str = None) -> np.ndarray:
+    """``backbone``'s global descriptors of every camera frame: float32 ``[B, Tf, G]``.
+
+    Reuses what :func:`remember_globals` kept for the same frame array and the same
+    backbone object (the visual k-NN expert's scoring keeps them), else runs
+    ``backbone.extract`` over the frames in batches of ``batch_size``.
+    """
+    frames, _ = episode_frames(episodes)
+    hit = _kept(episodes)
+    if hit is not None and hit[1] is backbone:
+        return hit[2]
+    b, tf = frames.shape[:2]
+    g = batched(lambda x: backbone.extract(x)[1], frames.reshape((-1,) + frames.shape[2:]),
+                batch_size, desc=desc)
+    g = g.reshape(b, tf, -1)
+    remember_globals(backbone, episodes, g)
+    return g

@@ -1,8 +1,14 @@
 """Learned stage classifier network: frame + skill -> {pre, effect, unsatisfied} (seed 002, §III-C).
 
-A small CNN embeds a low-resolution camera frame; a learned embedding of the
-skill index is concatenated to the pooled image features, and an MLP gives
-logits over the three stages. The expected stage set ``g(s)`` for the motion
+Two image encoders, one head design. ``encoder="cnn"``: a small CNN, trained with
+the head, embeds a low-resolution camera frame (:class:`StageClassifier`).
+``encoder="backbone"``: the frame is embedded by a pretrained backbone
+(``ivadjax.models``, frozen; the one the visual k-NN expert searches with), and only
+the head is trained on its global descriptor (:class:`StageHead`). ConditionNet
+(seed 002's [8]) also builds on pretrained encoders; with tens of training
+episodes the frozen features generalise where a CNN from scratch does not. Either
+way a learned embedding of the skill index is concatenated to the image features,
+and an MLP gives logits over the three stages. The expected stage set ``g(s)`` for the motion
 phase is applied by the stage expert (``ivadjax/moe/_stage_expert.py``), which
 trains this network; this module only classifies.
 
@@ -28,10 +34,12 @@ import numpy as np
 from ivadjax._checks import check_array, check_key, check_positive_int, is_concrete, value_range
 from ivadjax.models._features import check_images
 
-__all__ = ["STAGES", "StageClassifier", "StageModel", "stage_classifier_init",
-           "stage_classifier_apply", "stage_preprocess"]
+__all__ = ["STAGES", "ENCODERS", "StageClassifier", "StageHead", "StageModel",
+           "stage_classifier_init", "stage_head_init", "stage_classifier_apply",
+           "stage_preprocess"]
 
 STAGES: Tuple[str, str, str] = ("pre", "effect", "unsatisfied")
+ENCODERS: Tuple[str, str] = ("cnn", "backbone")
 
 
 class StageClassifier(nn.Module):
@@ -78,13 +86,53 @@ class StageClassifier(nn.Module):
         return nn.Dense(self.num_stages, name="fc2")(h)
 
 
+class StageHead(nn.Module):
+    """The stage head over a frozen backbone's global descriptor, conditioned on the skill.
+
+    Attributes:
+        num_skills: number of skills (embedding rows).
+        embed_dim: size of the skill embedding.
+        hidden: width of the MLP head.
+        num_stages: number of output classes (3: pre, effect, unsatisfied).
+    """
+
+    num_skills: int
+    embed_dim: int = 16
+    hidden: int = 128
+    num_stages: int = len(STAGES)
+
+    @nn.compact
+    def __call__(self, features: jax.Array, skill: jax.Array) -> jax.Array:
+        """Logits of the stage.
+
+        Args:
+            features: ``[B, G]`` float32 global descriptors (unit L2 norm, as
+                ``Backbone.extract`` gives them).
+            skill: ``[B]`` int32 skill indices in ``[0, num_skills)``.
+
+        Returns:
+            ``[B, num_stages]`` logits.
+        """
+        # unit-norm rows have entries of about 1/sqrt(G): scaled to about unit size
+        x = features * jnp.sqrt(jnp.float32(features.shape[-1]))
+        emb = nn.Embed(self.num_skills, self.embed_dim, name="skill_embed")(skill)  # [B, E]
+        h = nn.gelu(nn.Dense(self.hidden, name="fc1")(jnp.concatenate([x, emb], axis=-1)))
+        gate = nn.Dense(self.hidden, name="skill_gate")(emb)  # FiLM, as in StageClassifier
+        h = h * (1.0 + gate)
+        return nn.Dense(self.num_stages, name="fc2")(h)
+
+
 def _check(frames, skill, num_skills=None):
     check_array("frames", frames)
-    check_array("skill", skill)
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must have shape [B, H, W, 3], got {tuple(frames.shape)}")
-    if skill.ndim != 1 or skill.shape[0] != frames.shape[0]:
-        raise ValueError(f"skill must have shape [B] = [{frames.shape[0]}], got {tuple(skill.shape)}")
+    _check_skill(frames, skill, num_skills)
+
+
+def _check_skill(x, skill, num_skills):
+    check_array("skill", skill)
+    if skill.ndim != 1 or skill.shape[0] != x.shape[0]:
+        raise ValueError(f"skill must have shape [B] = [{x.shape[0]}], got {tuple(skill.shape)}")
     if not jnp.issubdtype(skill.dtype, jnp.integer):
         raise ValueError(f"skill must be integer skill indices, got dtype {skill.dtype}")
     if num_skills is not None and is_concrete(skill) and skill.size:
@@ -105,15 +153,18 @@ def stage_preprocess(frames_uint8, size: int = 64) -> jax.Array:
 
 @flax.struct.dataclass
 class StageModel:
-    """Parameters and static configuration of a :class:`StageClassifier` (a pytree).
+    """Parameters and static configuration of a stage network (a pytree).
 
     ``jax.grad`` of a loss of :func:`stage_classifier_apply` with respect to a
     ``StageModel`` gives a ``StageModel`` of gradients; optimise ``.params``.
 
     Attributes:
-        params: flax parameters (``conv*``, ``norm*``, ``skill_embed``, ``fc1``,
-            ``skill_gate``, ``fc2``).
-        num_skills, widths, embed_dim, hidden: static module configuration.
+        params: flax parameters (``conv*``, ``norm*`` for the CNN; ``skill_embed``,
+            ``fc1``, ``skill_gate``, ``fc2`` for both).
+        num_skills, widths, embed_dim, hidden: static module configuration
+            (``widths`` empty for the backbone head).
+        encoder: ``"cnn"`` (:class:`StageClassifier` over frames) or ``"backbone"``
+            (:class:`StageHead` over a backbone's global descriptors).
     """
 
     params: Any
@@ -121,9 +172,12 @@ class StageModel:
     widths: Tuple[int, ...] = flax.struct.field(pytree_node=False, default=(16, 32, 64, 64))
     embed_dim: int = flax.struct.field(pytree_node=False, default=16)
     hidden: int = flax.struct.field(pytree_node=False, default=64)
+    encoder: str = flax.struct.field(pytree_node=False, default="cnn")
 
     @property
-    def module(self) -> StageClassifier:
+    def module(self) -> nn.Module:
+        if self.encoder == "backbone":
+            return StageHead(self.num_skills, self.embed_dim, self.hidden)
         return StageClassifier(self.num_skills, self.widths, self.embed_dim, self.hidden)
 
 
@@ -149,6 +203,29 @@ def stage_classifier_init(key: jax.Array, num_skills: int, *, image_size: int = 
     image_size = check_positive_int("image_size", image_size)
     frames = jnp.zeros((1, image_size, image_size, 3), jnp.float32)
     template = jax.eval_shape(model.module.init, key, frames, jnp.zeros((1,), jnp.int32))["params"]
+    return model.replace(params=_init_like(template, key))
+
+
+def stage_head_init(key: jax.Array, num_skills: int, feature_dim: int, *, embed_dim: int = 16,
+                    hidden: int = 128) -> StageModel:
+    """Initial :class:`StageModel` of the head over backbone descriptors (:class:`StageHead`).
+
+    Args:
+        key: PRNG key.
+        num_skills: number of skills.
+        feature_dim: size G of the backbone's global descriptor.
+        embed_dim, hidden: :class:`StageHead` sizes.
+
+    Returns:
+        A :class:`StageModel` with ``encoder="backbone"``.
+    """
+    key = check_key("key", key)
+    model = StageModel(params=None, num_skills=check_positive_int("num_skills", num_skills),
+                       widths=(), embed_dim=check_positive_int("embed_dim", embed_dim),
+                       hidden=check_positive_int("hidden", hidden), encoder="backbone")
+    g = check_positive_int("feature_dim", feature_dim)
+    template = jax.eval_shape(model.module.init, key, jnp.zeros((1, g), jnp.float32),
+                              jnp.zeros((1,), jnp.int32))["params"]
     return model.replace(params=_init_like(template, key))
 
 
@@ -181,11 +258,13 @@ def _init_like(template, key: jax.Array):
 
 
 def stage_classifier_apply(model: StageModel, frames: jax.Array, skill: jax.Array) -> jax.Array:
-    """Stage logits of frames for the given skills.
+    """Stage logits of frames (or of their backbone descriptors) for the given skills.
 
     Args:
         model: a :class:`StageModel`.
-        frames: ``[B, H, W, 3]`` float32 in [0, 1] (see :func:`stage_preprocess`).
+        frames: for ``encoder="cnn"``, ``[B, H, W, 3]`` float32 in [0, 1] (see
+            :func:`stage_preprocess`); for ``encoder="backbone"``, the frames' global
+            descriptors ``[B, G]``.
         skill: ``[B]`` int skill indices.
 
     Returns:
@@ -198,5 +277,12 @@ def stage_classifier_apply(model: StageModel, frames: jax.Array, skill: jax.Arra
     if not isinstance(model, StageModel):
         raise ValueError(f"model must be a StageModel (from stage_classifier_init), got "
                          f"{type(model).__name__}")
-    _check(frames, skill, model.num_skills)
+    if model.encoder == "backbone":
+        check_array("frames", frames)
+        if frames.ndim != 2:
+            raise ValueError(f"frames must be global descriptors [B, G] for a backbone head, "
+                             f"got shape {tuple(frames.shape)}")
+        _check_skill(frames, skill, model.num_skills)
+    else:
+        _check(frames, skill, model.num_skills)
     return model.module.apply({"params": model.params}, frames, skill)

@@ -17,7 +17,8 @@ from ivadjax import knn
 from ivadjax._checks import check_int, check_positive_int, check_range
 from ivadjax._confidence import confidence
 from ivadjax._types import Episodes, ExpertOutput
-from ivadjax.moe._frames import abstain_before_first_frame, batched, episode_frames, hold_frames
+from ivadjax.moe._frames import (abstain_before_first_frame, batched, episode_frames, hold_frames,
+                                 remember_globals)
 
 __all__ = ["VisualKNN", "fit_visual_knn", "visual_knn_detect"]
 
@@ -49,10 +50,11 @@ def _check_backbone(backbone) -> None:
 
 def _image_scores(model_bank, backbone, images, *, k, top_images, refine, batch,
                   desc="visual k-NN: scoring"):
+    """Image scores ``[N]`` and the global descriptors ``[N, G]`` of ``images``."""
     def one(x):
         patches, glob = backbone.extract(x)
         _, s = knn.score(model_bank, patches, glob, k=k, top_images=top_images, refine=refine)
-        return s
+        return s, glob
 
     return batched(one, images, batch, desc=desc)
 
@@ -95,7 +97,7 @@ def fit_visual_knn(bank_episodes: Episodes, calib_episodes: Episodes, backbone, 
     patches, glob = batched(lambda x: tuple(backbone.extract(x)), images, batch_size,
                             desc="visual k-NN: bank features")
     bank = knn.build_bank(patches, glob)
-    cal = _image_scores(bank, backbone, cframes.reshape((-1,) + cframes.shape[2:]), k=k,
+    cal, _ = _image_scores(bank, backbone, cframes.reshape((-1,) + cframes.shape[2:]), k=k,
                         top_images=top_images, refine=refine, batch=batch_size,
                         desc="visual k-NN: calibration")
     thr = float(np.quantile(cal, threshold_quantile))
@@ -113,9 +115,11 @@ def visual_knn_detect(model: VisualKNN, backbone, episodes: Episodes,
     _check_backbone(backbone)
     batch_size = check_positive_int("batch_size", batch_size)
     b, tf = frames.shape[:2]
-    s = _image_scores(model.bank, backbone, frames.reshape((-1,) + frames.shape[2:]),
-                      k=model.k, top_images=model.top_images, refine=model.refine,
-                      batch=batch_size).reshape(b, tf)
+    s, glob = _image_scores(model.bank, backbone, frames.reshape((-1,) + frames.shape[2:]),
+                            k=model.k, top_images=model.top_images, refine=model.refine,
+                            batch=batch_size)
+    s = s.reshape(b, tf)
+    remember_globals(backbone, episodes, glob.reshape(b, tf, -1))  # for the stage head
     score = jnp.asarray(hold_frames(s, fidx, episodes.num_steps))
     eps = score / model.threshold
     out = ExpertOutput(score=score, eps=eps, pred=eps > 1.0, conf=confidence(eps, model.alpha))

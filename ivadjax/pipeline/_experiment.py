@@ -45,24 +45,44 @@ def _criterion(m: Mapping) -> float:
 
 
 #: Validation settings within this much of the best criterion count as equally
-#: accurate; among them the earliest (lowest event delay) is chosen.
+#: accurate (at least; see :func:`criterion_tolerance`); among them the earliest
+#: (lowest event delay) is chosen.
 CRITERION_TOLERANCE = 0.01
 
 
-def _choose(tried: Sequence[Mapping]) -> int:
-    """Index of the chosen candidate: accuracy first (mean of F1 and F1@50), then the
-    lowest event delay, then the fewest early false alarms."""
+def criterion_tolerance(anomalous: int) -> float:
+    """The selection rule's tolerance for a validation split of ``anomalous`` anomalous
+    episodes: the larger of :data:`CRITERION_TOLERANCE` and one episode's step.
+
+    One episode more or less detected (IoU above 0.5) moves F1@50 by about
+    ``1 / (2 n)`` near its top, so the criterion (the mean of F1 and F1@50) by
+    ``1 / (4 n)``. Differences below that step are one episode of a small split, not
+    accuracy; a smaller tolerance would let a single episode overrule the delay.
+    """
+    n = int(anomalous)
+    return max(CRITERION_TOLERANCE, 1.0 / (4 * n)) if n > 0 else CRITERION_TOLERANCE
+
+
+def _choose(tried: Sequence[Mapping], tolerance: float = CRITERION_TOLERANCE) -> int:
+    """Index of the chosen candidate: accuracy first (mean of F1 and F1@50, within
+    ``tolerance`` of the best), then the lowest event delay, then the fewest early
+    false alarms."""
     top = max(t["criterion"] for t in tried)
-    near = [i for i, t in enumerate(tried) if t["criterion"] >= top - CRITERION_TOLERANCE]
+    near = [i for i, t in enumerate(tried) if t["criterion"] >= top - tolerance]
     delay = lambda i: tried[i]["validation_event_delay"]  # noqa: E731
     key = lambda i: (delay(i) if delay(i) is not None and math.isfinite(delay(i)) else math.inf,  # noqa: E731
                      tried[i]["validation_early_false_alarms"], -tried[i]["criterion"])
     return min(near, key=key)
 
 
-_RULE = ("on the validation split: mean of F1 and F1@50 within "
-         f"{CRITERION_TOLERANCE} of the best, then the lowest event delay, then "
-         "the fewest early false alarms")
+def _rule(tolerance: float) -> str:
+    return (f"on the validation split: mean of F1 and F1@50 within {tolerance:.4f} of the "
+            f"best (the larger of {CRITERION_TOLERANCE} and 1 / (4 x anomalous validation "
+            "episodes)), then the lowest event delay, then the fewest early false alarms")
+
+
+def _anomalous(episodes) -> int:
+    return int(np.sum(np.asarray(episodes.label).any(axis=1)))
 
 
 def _tried(params: Mapping, res: Mapping) -> dict:
@@ -100,8 +120,8 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, windows: Seq
     which the gate alarms); it and the majority-filter window (``windows``) need no
     training: every trained gate is tried at each threshold and window. The rule
     (:func:`_choose`): the most accurate on validation (mean of F1 and F1@50 after
-    the causal filter, within ``CRITERION_TOLERANCE``), then the earliest (event
-    delay), then the fewest early false alarms.
+    the causal filter, within :func:`criterion_tolerance` of the validation split),
+    then the earliest (event delay), then the fewest early false alarms.
 
     Args:
         train_scores, train_ep: expert scores on the gate-training episodes.
@@ -130,10 +150,12 @@ def select_gate(train_scores, train_ep, val_scores, val_ep, *, key, windows: Seq
                              offline_column=False)["gate"]
             tried.append(_tried({**cand, "decision_threshold": thr, "window": w}, res))
             gates.append((gate, hist, thr))
-    i = _choose(tried)
+    tol = criterion_tolerance(_anomalous(val_ep))
+    i = _choose(tried, tol)
     gate, hist, thr = gates[i]
     return gate.replace(decision_threshold=thr), hist, {
-        "chosen": tried[i]["params"], "candidates": tried, "criterion": _RULE}
+        "chosen": tried[i]["params"], "candidates": tried, "criterion": _rule(tol),
+        "tolerance": tol}
 
 
 def select_windows(preds: Mapping[str, np.ndarray], episodes, windows: Sequence[int]) -> dict:
@@ -153,13 +175,14 @@ def select_windows(preds: Mapping[str, np.ndarray], episodes, windows: Sequence[
         ``{method: {"chosen": window, "candidates": [...], "criterion": rule}}``.
     """
     windows = _check_windows(windows)
+    tol = criterion_tolerance(_anomalous(episodes))
     out = {}
     for m, pred in preds.items():
         tried = [_tried({"window": w}, E.evaluate({m: pred}, episodes, window=w,
                                                   offline_column=False)[m])
                  for w in windows]
-        out[m] = {"chosen": tried[_choose(tried)]["params"]["window"], "candidates": tried,
-                  "criterion": _RULE}
+        out[m] = {"chosen": tried[_choose(tried, tol)]["params"]["window"],
+                  "candidates": tried, "criterion": _rule(tol), "tolerance": tol}
     return out
 
 
@@ -281,7 +304,9 @@ def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights
                              render=plan.needs_frames, mesh=mesh)
     clock.lap("simulation", tag)
     bb = None
-    if any(n == "visual_knn" for n in plan.experts):
+    stage_encoder = dict((expert_params or {}).get("stage_classifier") or {}).get("encoder")
+    if "visual_knn" in plan.experts or (
+            "stage_classifier" in plan.experts and stage_encoder == "backbone"):
         bb = models.get_backbone(backbone, weights=backbone_weights,
                                  input_size=backbone_input_size)
     ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb,

@@ -206,13 +206,15 @@ def _rescore_visual_knn(model, scores: ExpertScores, episodes) -> ExpertScores:
 
 def _fit_stage(splits, *, key, context: Context, **params):
     params.setdefault("progress", f"{context.task} stage classifier")
+    if params.get("encoder") == "backbone":
+        params.setdefault("backbone", context.backbone)
     if context.mesh is not None:
         params.setdefault("mesh", context.mesh)
     return moe.fit_stage_expert(splits["stage_train"], key=key, **params)
 
 
 def _score_stage(model, episodes, *, context: Context) -> ExpertScores:
-    out = moe.stage_expert_detect(model, episodes)
+    out = moe.stage_expert_detect(model, episodes, backbone=context.backbone)
     return ExpertScores(output=out, parts={"stage_classifier": out})
 
 

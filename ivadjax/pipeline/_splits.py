@@ -96,9 +96,18 @@ def simulate_splits(task, key, sizes: Mapping[str, int], *,
 
 
 def take_episodes(episodes: Episodes, index) -> Episodes:
-    """The episodes at ``index`` (int array or boolean mask over B)."""
+    """The episodes at ``index`` (int array or boolean mask over B).
+
+    Backbone descriptors kept for ``episodes``' frames (``ivadjax.moe.frame_globals``)
+    are kept for the subset too, so that scoring it does not run the backbone again.
+    """
+    from ivadjax.moe._frames import carry_globals
+
     check_episodes(episodes)
-    return episodes.take(index)
+    sub = episodes.take(index)
+    if sub.frames is not None:
+        carry_globals(episodes, sub, index)
+    return sub
 
 
 def without_kind(episodes: Episodes, kind: Optional[str]) -> Episodes:
