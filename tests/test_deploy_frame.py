@@ -197,7 +197,8 @@ def visual_parts(synthetic_run, request):  # noqa: F811
                     expert_names=names, num_skills=2, hidden=8, kernel=3, layers=2,
                     num_groups=(4, 1, 1), alpha_index=(0, 1, 2))
     backbone = types.SimpleNamespace(name="stand_in", input_size=16, grid=(2, 2),
-                                     spec=types.SimpleNamespace(mean=(0.0,) * 3, std=(1.0,) * 3))
+                                     spec=types.SimpleNamespace(mean=(0.0,) * 3, std=(1.0,) * 3),
+                                     extract=feats)  # the export never runs it
     run = P.Run(path="", manifest={"task": "synthetic", "window": 3,
                                    "experts": ["gmr", "visual_knn", "stage_classifier"]},
                 experts={"gmr": synthetic_run[0].experts["gmr"], "visual_knn": vis,
@@ -211,11 +212,11 @@ def visual_parts(synthetic_run, request):  # noqa: F811
     images = [None] * t
     for i in range(2, t, 3):
         images[i] = (rng.random((16, 16, 3)) * 255).astype(np.uint8)
-    return manifest, params, arrays, feats, ep, images
+    return manifest, params, arrays, feats, ep, images, run
 
 
 def test_visual_run_jax_numpy_onnx_agree_frame_by_frame(visual_parts):
-    manifest, params, arrays, feats, ep, images = visual_parts
+    manifest, params, arrays, feats, ep, images, _ = visual_parts
     assert params["conformal_visual_knn_threshold"] == 0.06  # from the calibration
     fs = make_frame_step(manifest, arrays)
     # the head reads the k-NN expert's global descriptor: no image input of its own
@@ -259,6 +260,19 @@ def test_visual_run_jax_numpy_onnx_agree_frame_by_frame(visual_parts):
         want = rt_np.step(x[t], images[t], s[t], ph[t])
         assert got.alarms == want.alarms
         assert want.alarms["visual_knn"] == (t >= 2 and want.experts["visual_knn"].score > 0.06)
+
+
+def test_stage_head_exports_only_with_its_backbone_and_the_visual_expert(visual_parts):
+    run = visual_parts[-1]
+    if run.experts["stage_classifier"].model.encoder != "backbone":
+        pytest.skip("the CNN reads the frame itself: no backbone to match")
+    no_knn = run._replace(experts={n: m for n, m in run.experts.items() if n != "visual_knn"})
+    with pytest.raises(ValueError, match="exports with the visual k-NN expert"):
+        fused_payload(no_knn, require_onnx=False)
+    other = run.context.backbone.__dict__ | {"input_size": 32}
+    moved = run._replace(context=run.context._replace(backbone=types.SimpleNamespace(**other)))
+    with pytest.raises(ValueError, match="backbone must be the one"):
+        fused_payload(moved, require_onnx=False)
 
 
 def test_two_stage_search_matches_the_reference():

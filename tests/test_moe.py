@@ -364,6 +364,15 @@ def test_stage_head_over_backbone_descriptors_learns_and_reuses_them(tmp_path):
     out_sub = moe.stage_expert_detect(expert, sub, backbone=bb)
     assert bb.calls == calls
     np.testing.assert_array_equal(np.asarray(out_sub.conf), np.asarray(out.conf)[[5, 1, 2]])
+    # an entry goes with its frame array
+    import gc
+
+    from ivadjax.moe import _frames
+    kept = id(ep2.frames)
+    assert kept in _frames._GLOBALS
+    del ep2, out2
+    gc.collect()
+    assert kept not in _frames._GLOBALS
     # eqs. 9-10 at the camera frames: an anomaly exactly where 'unsatisfied' is the stage
     assert np.mean(np.asarray(out.pred)[:, fidx] == (target == 2)) >= 0.9
     # saved and loaded back (no pickle): the same expert, the same decisions

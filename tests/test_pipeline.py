@@ -451,6 +451,11 @@ def test_registered_stage_classifier_reads_the_context_backbone():
     assert np.asarray(out.pred).shape == (4, 6) and len(calls) == 1  # reused, not rerun
     with pytest.raises(ValueError, match="backbone is needed"):
         spec.score(model, ep, context=CTX)
+    # the run loads a backbone for the head, not for the CNN
+    from ivadjax.pipeline._experts import needs_backbone
+    assert needs_backbone("stage_classifier", {"encoder": "backbone"})
+    assert not needs_backbone("stage_classifier", {}) and not needs_backbone("gmr")
+    assert needs_backbone("visual_knn")
 
 
 # ---- a run that stops leaves nothing behind -----------------------------------------

@@ -13,10 +13,10 @@ for a run whose plots did not travel with its metrics (the committed full run,
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import sys
-import tempfile
 
 
 def main(argv=None) -> int:
@@ -27,6 +27,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     from ivadjax.pipeline._report import plot_tradeoff
+    from ivadjax.pipeline._serialize import atomic_write_bytes
 
     path = os.path.join(args.run, "metrics.json")
     if not os.path.isfile(path):
@@ -43,16 +44,9 @@ def main(argv=None) -> int:
         print(f"error: --out {args.out} exists (pass --overwrite to replace it)",
               file=sys.stderr)
         return 2
-    task = os.path.basename(os.path.normpath(args.run))
-    folder = os.path.dirname(os.path.abspath(args.out))
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
-    os.close(fd)
-    try:
-        plot_tradeoff(tmp, curves, title=task)
-        os.replace(tmp, args.out)  # whole or absent
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    png = io.BytesIO()
+    plot_tradeoff(png, curves, title=os.path.basename(os.path.normpath(args.run)))
+    atomic_write_bytes(args.out, png.getvalue())  # whole or absent
     print(f"wrote {args.out} ({', '.join(curves)})")
     return 0
 

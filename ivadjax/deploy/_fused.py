@@ -257,22 +257,40 @@ def stage_logits(params: Mapping, frame01, skill: int, *, num_convs: int):
     return h @ params["fc2"]["kernel"] + params["fc2"]["bias"]
 
 
-class StageCNN:
+def _f32(a) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(a, np.float32))
+
+
+class _SkillHead:
+    """The skill-conditioned MLP both stage networks end in (``_skill_head`` in
+    ``ivadjax/moe/_stage.py``), float32: features ``[D]`` and a skill -> logits ``[3]``."""
+
+    def __init__(self, params: Mapping):
+        self._embed = _f32(params["skill_embed"]["embedding"])
+        self._fc1 = (_f32(params["fc1"]["kernel"]), _f32(params["fc1"]["bias"]))
+        self._gate = (_f32(params["skill_gate"]["kernel"]), _f32(params["skill_gate"]["bias"]))
+        self._fc2 = (_f32(params["fc2"]["kernel"]), _f32(params["fc2"]["bias"]))
+
+    def _head(self, feat, skill: int):
+        emb = self._embed[skill]
+        h = gelu(np.concatenate([feat, emb]) @ self._fc1[0] + self._fc1[1])
+        h = h * (1.0 + emb @ self._gate[0] + self._gate[1])
+        return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
+
+
+class StageCNN(_SkillHead):
     """:func:`stage_logits` with its parameters prepared once: kernels reshaped for the
     im2col product and everything in float32 (as the flax network computes)."""
 
     def __init__(self, params: Mapping, *, num_convs: int):
-        f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
+        super().__init__(params)
+        f = _f32
         self._convs = []
         for i in range(num_convs):
             c, n = params[f"conv{i}"], params[f"norm{i}"]
             kh, kw, cin, cout = np.shape(c["kernel"])
             self._convs.append((f(np.reshape(c["kernel"], (kh * kw * cin, cout))),
                                 f(c["bias"]), f(n["scale"]), f(n["bias"]), kh, kw))
-        self._embed = f(params["skill_embed"]["embedding"])
-        self._fc1 = (f(params["fc1"]["kernel"]), f(params["fc1"]["bias"]))
-        self._gate = (f(params["skill_gate"]["kernel"]), f(params["skill_gate"]["bias"]))
-        self._fc2 = (f(params["fc2"]["kernel"]), f(params["fc2"]["bias"]))
 
     def __call__(self, image_uint8, skill: int):
         """Logits ``[3]`` of one uint8 frame ``[S, S, 3]`` for ``skill``."""
@@ -288,31 +306,16 @@ class StageCNN:
                     cols[..., (i * kw + j) * c:(i * kw + j + 1) * c] = \
                         xp[i:i + 2 * ho:2, j:j + 2 * wo:2]
             x = gelu(_layer_norm(cols @ w + b, scale, bias))
-        feat = x.mean(axis=(0, 1))
-        emb = self._embed[skill]
-        h = gelu(np.concatenate([feat, emb]) @ self._fc1[0] + self._fc1[1])
-        h = h * (1.0 + emb @ self._gate[0] + self._gate[1])
-        return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
+        return self._head(x.mean(axis=(0, 1)), skill)
 
 
-class StageHeadNP:
+class StageHeadNP(_SkillHead):
     """``ivadjax.moe.StageHead`` in numpy (float32, as the flax network computes): a
     backbone's global descriptor ``[G]`` and a skill -> logits ``[3]``."""
 
-    def __init__(self, params: Mapping):
-        f = lambda a: np.ascontiguousarray(np.asarray(a, np.float32))  # noqa: E731
-        self._embed = f(params["skill_embed"]["embedding"])
-        self._fc1 = (f(params["fc1"]["kernel"]), f(params["fc1"]["bias"]))
-        self._gate = (f(params["skill_gate"]["kernel"]), f(params["skill_gate"]["bias"]))
-        self._fc2 = (f(params["fc2"]["kernel"]), f(params["fc2"]["bias"]))
-
     def __call__(self, global_features, skill: int):
         g = np.asarray(global_features, np.float32)
-        x = g * np.sqrt(np.float32(g.shape[-1]))
-        emb = self._embed[skill]
-        h = gelu(np.concatenate([x, emb]) @ self._fc1[0] + self._fc1[1])
-        h = h * (1.0 + emb @ self._gate[0] + self._gate[1])
-        return (h @ self._fc2[0] + self._fc2[1]).astype(np.float64)
+        return self._head(g * np.sqrt(np.float32(g.shape[-1])), skill)
 
 
 def stage_output(probs, phase, *, pre_until, effect_from) -> RuntimeOutput:

@@ -301,10 +301,9 @@ def fused_payload(run, *, coreset_ratio: Optional[float] = None, key=None,
                 raise ValueError("a stage classifier over backbone descriptors exports with "
                                  "the visual k-NN expert, whose backbone graph it shares; "
                                  "this run has none")
-            bb = run.context.backbone
-            if (str(bb.name), int(bb.input_size)) != tuple(stage.backbone):
-                raise ValueError(f"the stage classifier reads backbone {tuple(stage.backbone)}"
-                                 f" but the run's backbone is {(bb.name, bb.input_size)}")
+            from ivadjax.moe._stage_expert import check_stage_backbone
+
+            check_stage_backbone(stage, run.context.backbone)
         _stage_part(stage, cfg, arrays)
     _gate_part(run.gate, cfg, arrays)
     if feature_names is None:

@@ -127,11 +127,16 @@ def remember_globals(backbone, episodes: Episodes, globals_) -> None:
     for :func:`frame_globals` (the latest few frame arrays; an entry goes with its
     array)."""
     frames = episodes.frames
+    key = id(frames)
+
+    def forget(ref):  # the array is gone: so is its entry (unless a newer one took the id)
+        if _GLOBALS.get(key, (None,))[0] is ref:
+            del _GLOBALS[key]
+
     try:
-        ref = weakref.ref(frames)
+        ref = weakref.ref(frames, forget)
     except TypeError:  # an array type without weak references: not kept
         return
-    key = id(frames)
     _GLOBALS[key] = (ref, backbone, np.asarray(globals_, np.float32))
     _GLOBALS.move_to_end(key)
     while len(_GLOBALS) > _KEEP:

@@ -77,13 +77,21 @@ class StageClassifier(nn.Module):
             # function of (params, inputs) in training and inference alike.
             x = nn.gelu(nn.LayerNorm(name=f"norm{i}")(x))
         feat = x.mean(axis=(1, 2))  # [B, widths[-1]]
-        emb = nn.Embed(self.num_skills, self.embed_dim, name="skill_embed")(skill)  # [B, E]
-        h = jnp.concatenate([feat, emb], axis=-1)
-        h = nn.gelu(nn.Dense(self.hidden, name="fc1")(h))
-        # FiLM-style gate from the skill, so a frame can mean different stages per skill.
-        gate = nn.Dense(self.hidden, name="skill_gate")(emb)
-        h = h * (1.0 + gate)
-        return nn.Dense(self.num_stages, name="fc2")(h)
+        return _skill_head(self, feat, skill)
+
+
+def _skill_head(module: nn.Module, feat: jax.Array, skill: jax.Array) -> jax.Array:
+    """The MLP both stage networks end in, called inside ``module``'s compact
+    ``__call__`` (its submodules ``skill_embed``, ``fc1``, ``skill_gate``, ``fc2``).
+
+    ``h = gelu(W1 [feat, e] + b1) * (1 + Wg e + bg)``, logits ``W2 h + b2``, with
+    ``e`` the skill's embedding: the FiLM-style gate lets a frame mean different
+    stages per skill. ``feat [B, D]``, ``skill [B]`` -> ``[B, num_stages]``.
+    """
+    emb = nn.Embed(module.num_skills, module.embed_dim, name="skill_embed")(skill)  # [B, E]
+    h = nn.gelu(nn.Dense(module.hidden, name="fc1")(jnp.concatenate([feat, emb], axis=-1)))
+    gate = nn.Dense(module.hidden, name="skill_gate")(emb)
+    return nn.Dense(module.num_stages, name="fc2")(h * (1.0 + gate))
 
 
 class StageHead(nn.Module):
@@ -114,12 +122,7 @@ class StageHead(nn.Module):
             ``[B, num_stages]`` logits.
         """
         # unit-norm rows have entries of about 1/sqrt(G): scaled to about unit size
-        x = features * jnp.sqrt(jnp.float32(features.shape[-1]))
-        emb = nn.Embed(self.num_skills, self.embed_dim, name="skill_embed")(skill)  # [B, E]
-        h = nn.gelu(nn.Dense(self.hidden, name="fc1")(jnp.concatenate([x, emb], axis=-1)))
-        gate = nn.Dense(self.hidden, name="skill_gate")(emb)  # FiLM, as in StageClassifier
-        h = h * (1.0 + gate)
-        return nn.Dense(self.num_stages, name="fc2")(h)
+        return _skill_head(self, features * jnp.sqrt(jnp.float32(features.shape[-1])), skill)
 
 
 def _check(frames, skill, num_skills=None):

@@ -23,7 +23,7 @@ from ivadjax.moe._stage import (ENCODERS, StageModel, stage_classifier_apply,
                                 stage_classifier_init, stage_head_init, stage_preprocess)
 
 __all__ = ["StageExpert", "stage_targets", "expected_stages", "fit_stage_expert",
-           "stage_expert_detect", "stage_output"]
+           "stage_expert_detect", "stage_output", "check_stage_backbone"]
 
 PRE, EFFECT, UNSATISFIED = 0, 1, 2
 
@@ -229,6 +229,22 @@ def fit_stage_expert(episodes: Episodes, *, key, encoder: str = "cnn", backbone=
                        backbone=bb_id)
 
 
+def check_stage_backbone(expert: StageExpert, backbone) -> None:
+    """For a ``"backbone"`` head: ``backbone`` is the one it was trained on (same name
+    and input size).
+
+    Raises:
+        ValueError: ``backbone`` is None, not a backbone, or another one.
+    """
+    if backbone is None:
+        raise ValueError(f"backbone is needed: this stage classifier reads the global "
+                         f"descriptors of backbone {tuple(expert.backbone)}")
+    if _backbone_id(backbone) != tuple(expert.backbone):
+        raise ValueError(f"backbone must be the one the stage classifier was trained on, "
+                         f"{tuple(expert.backbone)} (name, input size), got "
+                         f"{_backbone_id(backbone)}")
+
+
 def stage_expert_detect(expert: StageExpert, episodes: Episodes, backbone=None) -> ExpertOutput:
     """Eqs. 9-10 per camera frame, held per physics frame: ``[B, T]``.
 
@@ -242,13 +258,7 @@ def stage_expert_detect(expert: StageExpert, episodes: Episodes, backbone=None) 
         raise ValueError(f"expert must be a StageExpert (from fit_stage_expert), got "
                          f"{type(expert).__name__}")
     if expert.model.encoder == "backbone":
-        if backbone is None:
-            raise ValueError(f"backbone is needed: this stage classifier reads the global "
-                             f"descriptors of backbone {tuple(expert.backbone)}")
-        if _backbone_id(backbone) != tuple(expert.backbone):
-            raise ValueError(f"backbone must be the one the stage classifier was trained on, "
-                             f"{tuple(expert.backbone)} (name, input size), got "
-                             f"{_backbone_id(backbone)}")
+        check_stage_backbone(expert, backbone)
     else:
         backbone = None
     x, skill, phase, _, (b, tf) = _stage_inputs(episodes, expert.image_size,

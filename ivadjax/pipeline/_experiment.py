@@ -22,7 +22,8 @@ from ivadjax._profile import Clock as _Clock
 from ivadjax.pipeline import _evaluate as E
 from ivadjax.pipeline import _report as R
 from ivadjax.pipeline import _runs
-from ivadjax.pipeline._experts import Context, check_experts, get_expert, task_features
+from ivadjax.pipeline._experts import (Context, check_experts, get_expert, needs_backbone,
+                                       task_features)
 from ivadjax.pipeline._fuse import (fit_experts, fit_fusion, fuse, gate_inputs, method_preds,
                                     rescore_experts, scaled_models, score_experts, write_back)
 from ivadjax.pipeline._splits import SPLITS, simulate_splits, split_key, take_episodes
@@ -304,9 +305,7 @@ def _prepare(plan: _Plan, *, features, expert_params, backbone, backbone_weights
                              render=plan.needs_frames, mesh=mesh)
     clock.lap("simulation", tag)
     bb = None
-    stage_encoder = dict((expert_params or {}).get("stage_classifier") or {}).get("encoder")
-    if "visual_knn" in plan.experts or (
-            "stage_classifier" in plan.experts and stage_encoder == "backbone"):
+    if any(needs_backbone(n, (expert_params or {}).get(n)) for n in plan.experts):
         bb = models.get_backbone(backbone, weights=backbone_weights,
                                  input_size=backbone_input_size)
     ctx = Context(task=plan.task, features=task_features(plan.task, features), backbone=bb,

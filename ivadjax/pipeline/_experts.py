@@ -15,7 +15,7 @@ hyperparameters (the command line binds them from gin).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence, Union
 
 import jax.numpy as jnp
 import numpy as np
@@ -25,7 +25,7 @@ from ivadjax._confidence import confidence
 from ivadjax._types import ExpertOutput
 
 __all__ = ["ExpertSpec", "ExpertScores", "Context", "register_expert", "expert_names",
-           "get_expert", "check_experts", "DEFAULT_FEATURES",
+           "get_expert", "check_experts", "needs_backbone", "DEFAULT_FEATURES",
            "task_features"]
 
 # GMR inputs (pose of the end effector relative to the object) and output
@@ -105,6 +105,9 @@ class ExpertSpec(NamedTuple):
             values as scoring again, without running the expert again).
         accepts: the library functions whose keyword arguments ``fit`` passes on
             (unknown gin bindings are refused before a run starts); empty: anything.
+        needs_backbone: the expert reads ``Context.backbone``: a bool, or
+            ``(params) -> bool`` of the keyword arguments its ``fit`` is given (the
+            run loads the backbone only when some expert needs it).
     """
 
     name: str
@@ -115,6 +118,14 @@ class ExpertSpec(NamedTuple):
     calibrate: Optional[Callable] = None
     rescore: Optional[Callable] = None
     accepts: tuple = ()
+    needs_backbone: Union[bool, Callable[[Mapping], bool]] = False
+
+
+def needs_backbone(name: str, params: Optional[Mapping] = None) -> bool:
+    """Whether the registered expert ``name``, fitted with ``params``, reads
+    ``Context.backbone`` (:attr:`ExpertSpec.needs_backbone`)."""
+    need = get_expert(name).needs_backbone
+    return bool(need(dict(params or {})) if callable(need) else need)
 
 
 def _thresholded(score, threshold, alpha, valid=None) -> ExpertOutput:
@@ -272,6 +283,7 @@ register_expert(ExpertSpec("gmr", _fit_gmr, _score_gmr, splits=("demos",),
 register_expert(ExpertSpec("visual_knn", _fit_visual_knn, _score_visual_knn, needs_frames=True,
                            splits=("demos", "calibration"), calibrate=_calibrate_visual_knn,
                            rescore=_rescore_visual_knn,
-                           accepts=(moe.fit_visual_knn,)))
+                           accepts=(moe.fit_visual_knn,), needs_backbone=True))
 register_expert(ExpertSpec("stage_classifier", _fit_stage, _score_stage, needs_frames=True,
-                           splits=("stage_train",), accepts=(moe.fit_stage_expert,)))
+                           splits=("stage_train",), accepts=(moe.fit_stage_expert,),
+                           needs_backbone=lambda p: p.get("encoder") == "backbone"))

@@ -63,8 +63,9 @@ def plot_timeline(path: str, episodes, index: int, outputs: Mapping, gate_out,
     fig.savefig(path, dpi=100)
 
 
-def plot_tradeoff(path: str, curves: Mapping[str, Mapping], title: str = "") -> None:
-    """Event delay against false alarms per normal episode, one line per method."""
+def plot_tradeoff(path, curves: Mapping[str, Mapping], title: str = "") -> None:
+    """Event delay against false alarms per normal episode, one line per method, as a
+    PNG into ``path`` (a file name or a binary file object)."""
     fig = _figure((5.5, 4.0))
     ax = fig.subplots()
     for name, c in curves.items():
@@ -77,4 +78,4 @@ def plot_tradeoff(path: str, curves: Mapping[str, Mapping], title: str = "") -> 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=100, format="png")
